@@ -1,0 +1,286 @@
+"""Memory-conditioned diffusion action expert, section 3.4 of the paper.
+
+A DiT denoises a chunk of T actions. The fused cognitive token c~ (projected and added to the diffusion
+timestep embedding) is prepended to the action tokens as one condition token ("cognition attention"
+through the joint self-attention); every block also cross-attends to the projected fused perceptual
+tokens p~ ("perception attention"). Noise schedules and DDIM sampling come from diffusers.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers.models.embeddings import get_timestep_embedding
+from einops import repeat
+from timm.layers import Attention, Mlp
+from torch import Tensor, nn
+
+
+def _tanh_gelu() -> nn.Module:
+    return nn.GELU(approximate="tanh")
+
+
+class TimestepEmbedder(nn.Module):
+    """Diffusion step -> 256-frequency sinusoid ([cos, sin]) -> Linear -> SiLU -> Linear."""
+
+    def __init__(self, hidden_size: int, frequency_dim: int = 256):
+        super().__init__()
+        self.frequency_dim = frequency_dim
+        self.mlp = nn.Sequential(
+            nn.Linear(frequency_dim, hidden_size), nn.SiLU(), nn.Linear(hidden_size, hidden_size)
+        )
+
+    def forward(self, t: Tensor) -> Tensor:
+        freqs = get_timestep_embedding(t, self.frequency_dim, flip_sin_to_cos=True, downscale_freq_shift=0)
+        return self.mlp(freqs.to(self.mlp[0].weight.dtype))  # [B, hidden]
+
+
+class CognitionEmbedder(nn.Module):
+    """Projects the cognitive token; holds the learned unconditional token of classifier-free guidance."""
+
+    def __init__(self, cognitive_dim: int, hidden_size: int):
+        super().__init__()
+        self.uncondition = nn.Parameter(torch.randn(1, cognitive_dim) * cognitive_dim**-0.5)
+        self.linear = nn.Linear(cognitive_dim, hidden_size)
+
+    def forward(self, c: Tensor, drop: Tensor | None = None) -> Tensor:
+        # c: [B, d_c]; drop: [B] bool, rows conditioned on the unconditional token instead
+        if drop is not None:
+            c = torch.where(drop[:, None], self.uncondition.to(c.dtype), c)
+        return self.linear(c)  # [B, hidden]
+
+
+class DiTBlock(nn.Module):
+    """x += SelfAttn(LN1 x); x += CrossAttn(LN3 x, P, P); x += MLP(LN2 x)."""
+
+    def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float, perception_attention: bool):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
+        self.attn = Attention(hidden_size, num_heads=num_heads, qkv_bias=True)
+        if perception_attention:
+            self.norm3 = nn.LayerNorm(hidden_size)
+            self.per_attn = nn.MultiheadAttention(hidden_size, num_heads, batch_first=True)
+        else:
+            self.norm3 = self.per_attn = None
+        self.norm2 = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
+        self.mlp = Mlp(hidden_size, int(hidden_size * mlp_ratio), act_layer=_tanh_gelu)
+
+    def forward(self, x: Tensor, perception: Tensor | None) -> Tensor:
+        # x: [B, 1+T, hidden]; perception: [B, N_p, hidden]
+        x = x + self.attn(self.norm1(x))
+        if self.per_attn is not None:
+            h = self.norm3(x)
+            x = x + self.per_attn(h, perception, perception, need_weights=False)[0]
+        return x + self.mlp(self.norm2(x))
+
+
+class FinalLayer(nn.Module):
+    def __init__(self, hidden_size: int, out_dim: int):
+        super().__init__()
+        self.norm_final = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
+        self.linear = nn.Linear(hidden_size, out_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.linear(self.norm_final(x))
+
+
+class DiffusionTransformer(nn.Module):
+    """Predicts the noise of a noisy action chunk given the fused cognitive and perceptual tokens."""
+
+    def __init__(
+        self,
+        action_dim: int,
+        chunk_size: int,
+        cognitive_dim: int,
+        perceptual_dim: int,
+        hidden_size: int = 1024,
+        depth: int = 24,
+        num_heads: int = 16,
+        mlp_ratio: float = 4.0,
+        perception_attention: bool = True,
+    ):
+        super().__init__()
+        self.x_embedder = nn.Linear(action_dim, hidden_size)
+        self.t_embedder = TimestepEmbedder(hidden_size)
+        self.z_embedder = CognitionEmbedder(cognitive_dim, hidden_size)
+        self.per_token_embedder = nn.Linear(perceptual_dim, hidden_size) if perception_attention else None
+        self.positional_embedding = nn.Parameter(torch.zeros(1 + chunk_size, hidden_size))
+        self.blocks = nn.ModuleList(
+            DiTBlock(hidden_size, num_heads, mlp_ratio, perception_attention) for _ in range(depth)
+        )
+        self.final_layer = FinalLayer(hidden_size, action_dim)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+        nn.init.normal_(self.positional_embedding, std=0.02)
+        for layer in (self.t_embedder.mlp[0], self.t_embedder.mlp[2]):
+            nn.init.normal_(layer.weight, std=0.02)
+        for block in self.blocks:
+            if block.per_attn is not None:  # perception attention starts as a no-op
+                nn.init.zeros_(block.per_attn.out_proj.weight)
+                nn.init.zeros_(block.per_attn.out_proj.bias)
+        nn.init.zeros_(self.final_layer.linear.weight)  # the first prediction is eps = 0
+        nn.init.zeros_(self.final_layer.linear.bias)
+
+    def forward(
+        self,
+        noisy_actions: Tensor,
+        t: Tensor,
+        cognition: Tensor,
+        perception: Tensor,
+        drop: Tensor | None = None,
+    ) -> Tensor:
+        # noisy_actions: [B, T, A]; t: [B]; cognition: [B, d_c]; perception: [B, N_p, d_p]
+        condition = self.t_embedder(t) + self.z_embedder(cognition, drop)  # [B, hidden]
+        x = torch.cat([condition[:, None], self.x_embedder(noisy_actions)], dim=1)  # [B, 1+T, hidden]
+        x = x + self.positional_embedding  # [B, 1+T, hidden]
+        per = (
+            self.per_token_embedder(perception) if self.per_token_embedder is not None else None
+        )  # [B, N_p, hidden]
+        for block in self.blocks:
+            x = block(x, per)
+        return self.final_layer(x[:, 1:])  # [B, T, A]
+
+
+class ActionExpert(nn.Module):
+    """Diffusion training loss and DDIM sampling (with classifier-free guidance) around the DiT."""
+
+    def __init__(
+        self,
+        action_dim: int,
+        chunk_size: int,
+        cognitive_dim: int,
+        perceptual_dim: int,
+        hidden_size: int = 1024,
+        depth: int = 24,
+        num_heads: int = 16,
+        mlp_ratio: float = 4.0,
+        perception_attention: bool = True,
+        num_train_timesteps: int = 100,
+        beta_schedule: str = "squaredcos_cap_v2",
+        repeated_diffusion_steps: int = 4,
+        cfg_dropout: float = 0.1,
+        clip_sample: bool = True,
+    ):
+        super().__init__()
+        self.net = DiffusionTransformer(
+            action_dim,
+            chunk_size,
+            cognitive_dim,
+            perceptual_dim,
+            hidden_size=hidden_size,
+            depth=depth,
+            num_heads=num_heads,
+            mlp_ratio=mlp_ratio,
+            perception_attention=perception_attention,
+        )
+        self.action_dim, self.chunk_size = action_dim, chunk_size
+        self.repeated_diffusion_steps = repeated_diffusion_steps
+        self.cfg_dropout = cfg_dropout
+        schedule = dict(num_train_timesteps=num_train_timesteps, beta_schedule=beta_schedule)
+        self.noise_scheduler = DDPMScheduler(prediction_type="epsilon", clip_sample=False, **schedule)
+        # "trailing" spacing starts sampling at the last training step (pure noise under this schedule).
+        # There 1/sqrt(alpha_bar) is ~2000, so without clipping the first predicted clean chunk amplifies
+        # any error of eps; clipping it to [-1, 1] (the range of normalised actions) keeps it bounded.
+        self.sampler = DDIMScheduler(
+            prediction_type="epsilon",
+            set_alpha_to_one=True,
+            timestep_spacing="trailing",
+            clip_sample=clip_sample,
+            clip_sample_range=1.0,
+            **schedule,
+        )
+
+    @property
+    def num_train_timesteps(self) -> int:
+        return self.noise_scheduler.config.num_train_timesteps
+
+    def loss(
+        self,
+        p: Tensor,
+        c: Tensor,
+        actions: Tensor,
+        action_pad: Tensor | None = None,
+        *,
+        noise: Tensor | None = None,
+        timesteps: Tensor | None = None,
+        drop: Tensor | None = None,
+    ) -> Tensor:
+        """Per-sample epsilon-MSE, each sample noised ``repeated_diffusion_steps`` times.
+
+        Args:
+            p: [B, N_p, d_p] fused perceptual tokens.  c: [B, 1, d_c] fused cognitive token.
+            actions: [B, T, A] normalised target chunk.  action_pad: [B, T] bool, chunk steps past the
+                episode end (excluded from the loss).
+            noise / timesteps / drop: optional draws of shape [R, B, T, A] / [R, B] / [R, B] (R repeats);
+                sampled when omitted (drop: the classifier-free-guidance condition dropout).
+        Returns:
+            [B] loss per sample.
+        """
+        R, B = self.repeated_diffusion_steps, actions.shape[0]
+        if noise is None:
+            noise = torch.randn((R, *actions.shape), device=actions.device, dtype=actions.dtype)
+        if timesteps is None:
+            timesteps = torch.randint(0, self.num_train_timesteps, (R, B), device=actions.device)
+        if drop is None:
+            drop = torch.rand(R, B, device=actions.device) < (self.cfg_dropout if self.training else 0.0)
+        target = repeat(actions, "b t a -> (r b) t a", r=R)  # [R*B, T, A]
+        noise = noise.flatten(0, 1)  # [R*B, T, A]
+        noisy = self.noise_scheduler.add_noise(target, noise, timesteps.flatten())  # [R*B, T, A]
+        eps = self.net(
+            noisy,
+            timesteps.flatten(),
+            repeat(c[:, 0], "b d -> (r b) d", r=R),
+            repeat(p, "b n d -> (r b) n d", r=R),
+            drop.flatten(),
+        )  # [R*B, T, A]
+        error = F.mse_loss(eps.float(), noise.float(), reduction="none").mean(-1)  # [R*B, T]
+        if action_pad is None:
+            valid = torch.ones_like(error)
+        else:
+            valid = repeat(~action_pad, "b t -> (r b) t", r=R).float()  # [R*B, T]
+        per_sample = (error * valid).sum(-1) / valid.sum(-1).clamp(min=1)  # [R*B]
+        return per_sample.view(R, B).mean(0)  # [B]
+
+    @torch.no_grad()
+    def sample(
+        self,
+        p: Tensor,
+        c: Tensor,
+        *,
+        num_inference_steps: int = 10,
+        cfg_scale: float = 1.5,
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """DDIM (eta 0) from Gaussian noise to a normalised chunk [B, T, A].
+
+        With ``cfg_scale != 1`` the conditional and unconditional branches run as one doubled batch and
+        eps = eps_u + s * (eps_c - eps_u); the perceptual tokens condition both branches.
+        """
+        B = p.shape[0]
+        x = noise
+        if x is None:
+            x = torch.randn(
+                (B, self.chunk_size, self.action_dim), device=p.device, dtype=p.dtype, generator=generator
+            )
+        cognition, perception, drop = c[:, 0], p, None
+        guided = cfg_scale != 1.0
+        if guided:
+            cognition, perception = torch.cat([cognition, cognition]), torch.cat([perception, perception])
+            drop = torch.arange(2 * B, device=p.device) >= B  # second half: unconditional
+        self.sampler.set_timesteps(num_inference_steps, device=p.device)
+        for t in self.sampler.timesteps:
+            model_in = torch.cat([x, x]) if guided else x  # [B or 2B, T, A]
+            eps = self.net(model_in, t.expand(model_in.shape[0]), cognition, perception, drop)
+            if guided:
+                eps_c, eps_u = eps.chunk(2)
+                eps = eps_u + cfg_scale * (eps_c - eps_u)
+            x = self.sampler.step(eps, t, x).prev_sample  # [B, T, A]
+        return x

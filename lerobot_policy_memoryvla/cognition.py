@@ -1,0 +1,150 @@
+"""Vision-language cognition module, section 3.2 of the paper.
+
+The current RGB frame goes through DINOv2 and SigLIP in parallel (timm); their patch tokens, concatenated
+on channels, are the raw visual tokens. They become
+
+* the perceptual tokens ``p`` [B, N_p, d_p] through an SE bottleneck, and
+* the cognitive token ``c`` [B, 1, d_c]: projected into the LLM embedding space, placed after BOS and
+  before the prompt, read by a causal LM whose final hidden state at EOS (the last non-pad token) is c.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import timm
+import torch
+import torchvision.transforms.v2.functional as TF
+from einops import rearrange
+from timm.data import resolve_data_config
+from timm.layers import SEModule
+from torch import Tensor, nn
+from torchvision.transforms import InterpolationMode
+from transformers import AutoConfig, AutoModel
+
+
+def build_featurizer(name: str, kwargs: dict[str, Any], weights: str | None) -> nn.Module:
+    """A timm ViT cut after its second-to-last block (the last block, final norm and heads are unused).
+
+    ``weights``: None (random init), "timm" (timm's published weights) or a local weight file.
+    """
+    overlay = {"file": weights} if weights not in (None, "timm") else None
+    model = timm.create_model(
+        name, pretrained=weights is not None, pretrained_cfg_overlay=overlay, num_classes=0, **kwargs
+    )
+    model.prune_intermediate_layers(indices=[len(model.blocks) - 2], prune_norm=True, prune_head=True)
+    return model
+
+
+class DinoSigLIPBackbone(nn.Module):
+    """Runs both featurizers on one image and concatenates their patch tokens (DINO first)."""
+
+    def __init__(self, dino: nn.Module, siglip: nn.Module):
+        super().__init__()
+        self.dino_featurizer, self.siglip_featurizer = dino, siglip
+        if dino.patch_embed.grid_size != siglip.patch_embed.grid_size:
+            raise ValueError(
+                f"DINO and SigLIP must give the same patch grid, got {dino.patch_embed.grid_size} and "
+                f"{siglip.patch_embed.grid_size}; choose their img_size/patch_size accordingly."
+            )
+        for prefix, model in (("dino", dino), ("siglip", siglip)):
+            data = resolve_data_config({}, model=model)  # each backbone's own normalisation
+            self.register_buffer(
+                f"{prefix}_mean", torch.tensor(data["mean"]).view(1, 3, 1, 1), persistent=False
+            )
+            self.register_buffer(
+                f"{prefix}_std", torch.tensor(data["std"]).view(1, 3, 1, 1), persistent=False
+            )
+
+    @property
+    def grid_size(self) -> tuple[int, int]:
+        return tuple(self.dino_featurizer.patch_embed.grid_size)
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid_size[0] * self.grid_size[1]
+
+    @property
+    def embed_dim(self) -> int:
+        return self.dino_featurizer.embed_dim + self.siglip_featurizer.embed_dim
+
+    @staticmethod
+    def _patch_tokens(model: nn.Module, images: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+        size = list(model.patch_embed.img_size)
+        if list(images.shape[-2:]) != size:
+            images = TF.resize(images, size, interpolation=InterpolationMode.BICUBIC, antialias=True)
+        x = (images - mean) / std  # [B, 3, H, W]
+        (tokens,) = model.forward_intermediates(
+            x, indices=[len(model.blocks) - 1], norm=False, output_fmt="NLC", intermediates_only=True
+        )
+        return tokens  # [B, N, D], prefix (cls/register) tokens removed
+
+    def forward(self, images: Tensor) -> Tensor:
+        # images: [B, 3, H, W] in [0, 1]
+        dino = self._patch_tokens(self.dino_featurizer, images, self.dino_mean, self.dino_std)
+        siglip = self._patch_tokens(self.siglip_featurizer, images, self.siglip_mean, self.siglip_std)
+        return torch.cat([dino, siglip], dim=-1)  # [B, N, D_dino + D_siglip]
+
+
+class PerceptualCompression(nn.Module):
+    """SE bottleneck on the patch map: 1x1 conv C -> 2 d_p, ReLU, squeeze-excitation, 1x1 conv -> d_p."""
+
+    def __init__(self, in_dim: int, out_dim: int, squeeze_dim: int = 32):
+        super().__init__()
+        hidden = 2 * out_dim
+        self.reduce = nn.Conv2d(in_dim, hidden, kernel_size=1, bias=False)
+        self.act = nn.ReLU()
+        self.excite = SEModule(hidden, rd_channels=squeeze_dim)
+        self.expand = nn.Conv2d(hidden, out_dim, kernel_size=1, bias=False)
+
+    def forward(self, tokens: Tensor, grid_size: tuple[int, int]) -> Tensor:
+        x = rearrange(tokens, "b (h w) c -> b c h w", h=grid_size[0], w=grid_size[1])  # [B, C, h, w]
+        x = self.expand(self.excite(self.act(self.reduce(x))))  # [B, d_p, h, w]
+        return rearrange(x, "b c h w -> b (h w) c")  # [B, N_p, d_p]
+
+
+def build_llm(llm_config: dict[str, Any], name_or_path: str | None) -> nn.Module:
+    """The LM body (no LM head: only hidden states are used), from weights or randomly initialised."""
+    config = AutoConfig.for_model(**llm_config)
+    if name_or_path is None:
+        return AutoModel.from_config(config)
+    return AutoModel.from_pretrained(name_or_path, config=config, dtype=torch.float32)
+
+
+class VisionLanguageCognition(nn.Module):
+    """(image, prompt tokens) -> perceptual tokens p and cognitive token c."""
+
+    def __init__(
+        self, vision_backbone: DinoSigLIPBackbone, llm: nn.Module, perceptual_dim: int, squeeze_dim: int
+    ):
+        super().__init__()
+        self.vision_backbone = vision_backbone
+        self.llm = llm
+        vision_dim, llm_dim = vision_backbone.embed_dim, llm.config.hidden_size
+        self.projector = nn.Sequential(  # Prismatic's fused GELU MLP
+            nn.Linear(vision_dim, 4 * vision_dim),
+            nn.GELU(),
+            nn.Linear(4 * vision_dim, llm_dim),
+            nn.GELU(),
+            nn.Linear(llm_dim, llm_dim),
+        )
+        self.per_compr = PerceptualCompression(vision_dim, perceptual_dim, squeeze_dim)
+
+    @property
+    def num_perceptual_tokens(self) -> int:
+        return self.vision_backbone.num_patches
+
+    def forward(self, images: Tensor, tokens: Tensor, attention_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """images [B, 3, H, W] in [0, 1]; tokens/attention_mask [B, S] as ``[BOS, prompt, EOS, pad...]``."""
+        raw = self.vision_backbone(images)  # [B, N, C]
+        p = self.per_compr(raw, self.vision_backbone.grid_size)  # [B, N_p, d_p]
+        visual = self.projector(raw)  # [B, N, d_c]
+        text = self.llm.get_input_embeddings()(tokens)  # [B, S, d_c]
+        inputs = torch.cat([text[:, :1], visual.to(text.dtype), text[:, 1:]], dim=1)  # [B, 1+N+S-1, d_c]
+        mask = attention_mask.bool()
+        visible = torch.ones(visual.shape[:2], dtype=torch.bool, device=mask.device)
+        mask = torch.cat([mask[:, :1], visible, mask[:, 1:]], dim=1)  # [B, N+S]
+        hidden = self.llm(inputs_embeds=inputs, attention_mask=mask.long(), use_cache=False).last_hidden_state
+        eos = mask.shape[1] - 1 - mask.flip(1).int().argmax(dim=1)  # [B] index of the last real token
+        c = hidden[torch.arange(hidden.shape[0], device=hidden.device), eos][:, None]  # [B, 1, d_c]
+        return p, c

@@ -1,0 +1,492 @@
+"""Configuration of the MemoryVLA policy (Shi et al., ICLR 2026).
+
+Every field below is settable from the LeRobot CLIs as ``--policy.<field>=...``. Fields marked "preset"
+default to ``None`` and are filled from :data:`PRESETS` by ``preset`` (``paper``, ``small`` or ``tiny``); a
+value given explicitly always wins over the preset. After ``__post_init__`` no field is ``None`` any
+more, so a saved ``config.json`` rebuilds exactly the same network without knowing about presets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+
+# The LLaMA-2-7B architecture of the paper, as in meta-llama/Llama-2-7b-hf (its 32000-token vocabulary;
+# the Prismatic checkpoints add <PAD> and pad the embedding to 32064 rows).
+_LLAMA2_7B = {
+    "model_type": "llama",
+    "hidden_size": 4096,
+    "intermediate_size": 11008,
+    "num_hidden_layers": 32,
+    "num_attention_heads": 32,
+    "num_key_value_heads": 32,
+    "vocab_size": 32000,
+    "max_position_embeddings": 4096,
+    "rms_norm_eps": 1e-5,
+    "rope_theta": 10000.0,
+    "hidden_act": "silu",
+    "tie_word_embeddings": False,
+    "bos_token_id": 1,
+    "eos_token_id": 2,
+}
+
+# HuggingFaceTB/SmolLM2-360M: an open 360M LLaMA-architecture LM (Apache-2.0).
+_SMOLLM2_360M = {
+    "model_type": "llama",
+    "hidden_size": 960,
+    "intermediate_size": 2560,
+    "num_hidden_layers": 32,
+    "num_attention_heads": 15,
+    "num_key_value_heads": 5,
+    "head_dim": 64,
+    "vocab_size": 49152,
+    "max_position_embeddings": 8192,
+    "rms_norm_eps": 1e-5,
+    "rope_theta": 100000.0,
+    "hidden_act": "silu",
+    "tie_word_embeddings": True,
+    "bos_token_id": 0,
+    "eos_token_id": 0,
+}
+
+# A random-init LLaMA small enough for CPU tests; its vocabulary is the built-in byte-level tokenizer's
+# (256 bytes + <s>, </s>, <pad>).
+_TINY_LLAMA = {
+    "model_type": "llama",
+    "hidden_size": 64,
+    "intermediate_size": 128,
+    "num_hidden_layers": 2,
+    "num_attention_heads": 4,
+    "num_key_value_heads": 2,
+    "vocab_size": 259,
+    "max_position_embeddings": 512,
+    "rms_norm_eps": 1e-5,
+    "rope_theta": 10000.0,
+    "hidden_act": "silu",
+    "tie_word_embeddings": False,
+}
+
+_TINY_VIT = {"img_size": 64, "patch_size": 8, "embed_dim": 32, "depth": 3, "num_heads": 2}
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Exactly the paper's network: DINOv2 ViT-L/14-reg4 + SigLIP SO400M/14 at 224 px, LLaMA-2-7B,
+    # 256x256 perceptual tokens, DiT-L (24 x 1024, 16 heads) with perception attention, bf16 autocast.
+    "paper": {
+        "dino_backbone": "vit_large_patch14_reg4_dinov2.lvd142m",
+        "dino_kwargs": {"img_size": 224},
+        "dino_weights": "timm",
+        "siglip_backbone": "vit_so400m_patch14_siglip_224.webli",
+        "siglip_kwargs": {},
+        "siglip_weights": "timm",
+        "image_size": 224,
+        "llm_name_or_path": "meta-llama/Llama-2-7b-hf",
+        "llm_config": _LLAMA2_7B,
+        "tokenizer_max_length": 64,
+        "perceptual_dim": 256,
+        "dit_hidden_size": 1024,
+        "dit_depth": 24,
+        "dit_num_heads": 16,
+        "dtype": "bfloat16",
+    },
+    # Fine-tunable on one 24 GB GPU: DINOv2 ViT-S/14-reg4 (22M) + SigLIP2 B/16 at 256 px (93M), both
+    # giving a 16x16 grid, SmolLM2-360M, DiT-B (12 x 768, 12 heads).
+    "small": {
+        "dino_backbone": "vit_small_patch14_reg4_dinov2.lvd142m",
+        "dino_kwargs": {"img_size": 224},
+        "dino_weights": "timm",
+        "siglip_backbone": "vit_base_patch16_siglip_256.v2_webli",
+        "siglip_kwargs": {},
+        "siglip_weights": "timm",
+        "image_size": 256,
+        "llm_name_or_path": "HuggingFaceTB/SmolLM2-360M",
+        "llm_config": _SMOLLM2_360M,
+        "tokenizer_max_length": 64,
+        "perceptual_dim": 256,
+        "dit_hidden_size": 768,
+        "dit_depth": 12,
+        "dit_num_heads": 12,
+        "dtype": "bfloat16",
+    },
+    # Random-init miniatures of the same architecture (same timm families, a LLaMA, a DiT) with the
+    # built-in byte-level tokenizer: for tests and the CPU demo, nothing is downloaded.
+    "tiny": {
+        "dino_backbone": "vit_small_patch14_reg4_dinov2",
+        "dino_kwargs": _TINY_VIT,
+        "dino_weights": None,
+        "siglip_backbone": "vit_so400m_patch14_siglip_224",
+        "siglip_kwargs": {**_TINY_VIT, "mlp_ratio": 2.0},
+        "siglip_weights": None,
+        "image_size": 64,
+        "llm_name_or_path": None,
+        "llm_config": _TINY_LLAMA,
+        "tokenizer_max_length": 112,
+        "perceptual_dim": 32,
+        "dit_hidden_size": 64,
+        "dit_depth": 2,
+        "dit_num_heads": 4,
+        "dtype": "float32",
+    },
+}
+
+MEMORY_TYPES = ("both", "cognitive", "perceptual", "none")
+FUSION_TYPES = ("gate", "add")
+CONSOLIDATION_TYPES = ("merge", "fifo")
+MEMORY_WRITE_TYPES = ("raw", "fused")
+LOSS_FRAMES = ("all", "last")
+DTYPES = ("float32", "bfloat16", "float16")
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"`{name}` must be one of {choices}, got {value!r}.")
+
+
+@PreTrainedConfig.register_subclass("memoryvla")
+@dataclass
+class MemoryVLAConfig(PreTrainedConfig):
+    """MemoryVLA: VLM cognition -> Perceptual-Cognitive Memory Bank -> memory-conditioned DiT action expert.
+
+    Size presets
+        preset: "paper" (the paper's 8B model), "small" (one 24 GB GPU) or "tiny" (CPU tests/demo).
+            It fills every field documented as "preset" that is left at None.
+
+    Vision-language cognition (section 3.2)
+        dino_backbone / siglip_backbone: timm model names (with pretrained tag) of the two ViTs that run in
+            parallel on the current frame; their patch tokens (second-to-last block, no final norm, prefix
+            tokens dropped) are concatenated on channels. Preset.
+        dino_kwargs / siglip_kwargs: extra `timm.create_model` arguments (img_size, or shrunken sizes for
+            the tiny preset). Preset.
+        dino_weights / siglip_weights: None = random init, "timm" = timm's published weights for the model
+            name (downloaded from the hub), or a path to a local weight file with timm's key names. Only
+            used when a policy is built fresh, never when loading a MemoryVLA checkpoint. Preset.
+        image_size: side length the preprocessor resizes the camera image to; a backbone with another
+            input size resizes again inside the model. Preset.
+        image_key: the camera fed to the model (MemoryVLA uses one third-person RGB view). None = the
+            first visual input feature.
+        llm_config: the causal LM's architecture as a transformers config dict (with "model_type"). Stored
+            in the checkpoint so that it rebuilds offline. None = read from `llm_name_or_path`. Preset.
+        llm_name_or_path: hub id or local directory of the LM weights (`AutoModel.from_pretrained`);
+            None = random init from `llm_config`. Used only when building a fresh policy. Preset.
+        tokenizer_name_or_path: hub id or local directory of the tokenizer; None = `llm_name_or_path`, or
+            the built-in byte-level tokenizer when that is None too. The tokenizer is embedded in the
+            saved preprocessor, so checkpoints never need it again.
+        tokenizer_max_length: padded length of the tokenized prompt (BOS + prompt + EOS). Preset.
+        perceptual_dim: channels d_p of the 256 (16x16) perceptual tokens after the SE bottleneck. Preset.
+        perceptual_squeeze_dim: channels of the squeeze-excitation gate inside the bottleneck.
+        freeze_vision_backbones / freeze_llm: exclude those parameters from training (the paper trains
+            everything).
+        gradient_checkpointing: recompute LLM activations in the backward pass to save memory.
+
+    Perceptual-Cognitive Memory Bank (section 3.3)
+        memory_type: "both", "cognitive" (only the cognitive stream has memory), "perceptual" or "none"
+            (the no-memory baseline: the current tokens go straight to the action expert).
+        memory_length: capacity L of each stream (entries per env row).
+        n_retrieval_layers: transformer layers of cross-attention from the current tokens to the bank.
+        memory_num_heads: attention heads of those layers; 1 is the authors' single-head block.
+        memory_timestep_encoding: add the sinusoidal+MLP encoding of each entry's timestep to its keys.
+        memory_fusion: "gate" (x~ = g*H + (1-g)*x, g = sigmoid(W[x;H])) or "add" ((x + H) / 2).
+        memory_consolidation: "merge" (average the most cosine-similar adjacent pair when the bank
+            overflows; the merged entry keeps the earlier timestep) or "fifo" (drop the oldest).
+        memory_write: what is stored: "raw" working-memory tokens (the authors' code) or the "fused" ones
+            (the paper's text).
+
+    Training with a history window (LeRobot samples single frames in random order)
+        memory_window: W frames loaded per sample through the delta indices; the bank is rebuilt through
+            them in temporal order and each frame reads the detached entries of the frames before it.
+        memory_stride: frames between two window entries. None = `n_action_steps` (1 with the action
+            ensemble), so that one entry is one model call at inference, in the same timestep unit.
+        loss_frames: "all" supervises the action chunk of every frame of the window (the authors' group
+            loader); "last" only the current frame.
+        augment_images: the paper's augmentation (random resized crop of 90% area, brightness, contrast,
+            saturation, hue), drawn once per window, training only.
+        fps: dataset frame rate, used to turn sample timestamps into frame indices. None = taken from the
+            dataset when the policy is built for training.
+
+    Memory-conditioned action expert (section 3.4)
+        chunk_size: actions predicted per model call (T).
+        n_action_steps: actions executed from each chunk before the model is called again.
+        dit_hidden_size / dit_depth / dit_num_heads: DiT size. Preset.
+        dit_mlp_ratio: DiT feed-forward width factor.
+        perception_attention: cross-attention from the action tokens to the fused perceptual tokens in
+            every block (off: the CogACT action expert, conditioned on the cognitive token only).
+        num_train_timesteps / beta_schedule: diffusion noise schedule (diffusers names).
+        num_inference_steps: DDIM sampling steps (eta 0, "trailing" spacing: 99, 89, ..., 9 for 10 of 100).
+        clip_sample: clip each predicted clean chunk to [-1, 1], the range of normalised actions. The
+            authors' sampler does not clip (set False to reproduce it exactly); at the first step
+            1/sqrt(alpha_bar) is about 2000 under this schedule, so clipping keeps sampling stable.
+        repeated_diffusion_steps: noise draws per training sample.
+        cfg_dropout: probability of replacing the fused cognitive token by the learned unconditional
+            embedding during training.
+        cfg_scale: classifier-free guidance scale at inference; 1 skips the unconditional branch.
+
+    Inference
+        action_ensemble: CogACT's adaptive ensemble: query the model every step and average the actions that
+            the last `ensemble_horizon` chunks predicted for this step, weighted by
+            softmax(ensemble_alpha * cosine similarity to the newest prediction).
+        ensemble_horizon / ensemble_alpha: see above (the authors use 7 on WidowX, 2 on the Google robot).
+
+    Actions
+        gripper_index: index of the gripper in the action vector (6 for 7-DoF arms), or None. When set the
+            gripper is left unnormalised (unless `normalize_gripper`) and, with `binarize_gripper`,
+            snapped on output to the nearer end of its dataset range.
+
+    Optimisation (the paper: AdamW, lr 2e-5, no weight decay, clip 1.0, constant schedule)
+        optimizer_lr / optimizer_betas / optimizer_eps / optimizer_weight_decay / optimizer_grad_clip_norm.
+        vision_lr / llm_lr: separate learning rates of the vision backbones and of the LLM (None = lr).
+        dtype: autocast dtype that lerobot-train hands to Accelerate ("bfloat16" for GPUs). Preset.
+    """
+
+    preset: str = "paper"
+
+    # Vision-language cognition.
+    dino_backbone: str | None = None
+    dino_kwargs: dict[str, Any] | None = None
+    dino_weights: str | None = None
+    siglip_backbone: str | None = None
+    siglip_kwargs: dict[str, Any] | None = None
+    siglip_weights: str | None = None
+    image_size: int | None = None
+    image_key: str | None = None
+    llm_config: dict[str, Any] | None = None
+    llm_name_or_path: str | None = None
+    tokenizer_name_or_path: str | None = None
+    tokenizer_max_length: int | None = None
+    perceptual_dim: int | None = None
+    perceptual_squeeze_dim: int = 32
+    freeze_vision_backbones: bool = False
+    freeze_llm: bool = False
+    gradient_checkpointing: bool = False
+
+    # Perceptual-Cognitive Memory Bank.
+    memory_type: str = "both"
+    memory_length: int = 16
+    n_retrieval_layers: int = 2
+    memory_num_heads: int = 1
+    memory_timestep_encoding: bool = True
+    memory_fusion: str = "gate"
+    memory_consolidation: str = "merge"
+    memory_write: str = "raw"
+
+    # History-window training.
+    memory_window: int = 16
+    memory_stride: int | None = None
+    loss_frames: str = "all"
+    augment_images: bool = True
+    fps: float | None = None
+
+    # Action expert.
+    chunk_size: int = 16
+    n_action_steps: int = 8
+    dit_hidden_size: int | None = None
+    dit_depth: int | None = None
+    dit_num_heads: int | None = None
+    dit_mlp_ratio: float = 4.0
+    perception_attention: bool = True
+    num_train_timesteps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    num_inference_steps: int = 10
+    clip_sample: bool = True
+    repeated_diffusion_steps: int = 4
+    cfg_dropout: float = 0.1
+    cfg_scale: float = 1.5
+
+    # Inference.
+    action_ensemble: bool = False
+    ensemble_horizon: int = 7
+    ensemble_alpha: float = 0.1
+
+    # Actions.
+    gripper_index: int | None = None
+    normalize_gripper: bool = False
+    binarize_gripper: bool = True
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            # Each backbone normalises its own input (ImageNet for DINO, 0.5/0.5 for SigLIP).
+            "VISUAL": NormalizationMode.IDENTITY,
+            # MemoryVLA reads only RGB and language; the state passes through untouched.
+            "STATE": NormalizationMode.IDENTITY,
+            # 1st/99th percentiles -> [-1, 1], clipped by the preprocessor.
+            "ACTION": NormalizationMode.QUANTILES,
+        }
+    )
+
+    # Optimisation.
+    optimizer_lr: float = 2e-5
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 0.0
+    optimizer_grad_clip_norm: float = 1.0
+    vision_lr: float | None = None
+    llm_lr: float | None = None
+    dtype: str | None = None
+
+    push_to_hub: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_choice("preset", self.preset, tuple(PRESETS))
+        self._apply_preset()
+        _check_choice("memory_type", self.memory_type, MEMORY_TYPES)
+        _check_choice("memory_fusion", self.memory_fusion, FUSION_TYPES)
+        _check_choice("memory_consolidation", self.memory_consolidation, CONSOLIDATION_TYPES)
+        _check_choice("memory_write", self.memory_write, MEMORY_WRITE_TYPES)
+        _check_choice("loss_frames", self.loss_frames, LOSS_FRAMES)
+        _check_choice("dtype", self.dtype, DTYPES)
+        if "model_type" not in self.llm_config:
+            raise ValueError(f"`llm_config` needs a 'model_type' key, got keys {sorted(self.llm_config)}.")
+        positive = (
+            "memory_length",
+            "n_retrieval_layers",
+            "memory_num_heads",
+            "memory_window",
+            "chunk_size",
+            "n_action_steps",
+            "num_inference_steps",
+            "repeated_diffusion_steps",
+            "ensemble_horizon",
+            "image_size",
+            "perceptual_dim",
+            "dit_depth",
+            "num_train_timesteps",
+        )
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+        if self.memory_stride is None:
+            self.memory_stride = 1 if self.action_ensemble else self.n_action_steps
+        if self.memory_stride < 1:
+            raise ValueError(f"`memory_stride` must be >= 1, got {self.memory_stride}.")
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(
+                f"`n_action_steps` ({self.n_action_steps}) cannot exceed `chunk_size` ({self.chunk_size})."
+            )
+        if self.action_ensemble and self.ensemble_horizon > self.chunk_size:
+            raise ValueError(
+                f"`ensemble_horizon` ({self.ensemble_horizon}) cannot exceed `chunk_size` ({self.chunk_size})."
+            )
+        if self.tokenizer_max_length < 3:
+            raise ValueError(
+                f"`tokenizer_max_length` must leave room for BOS, a prompt and EOS, got {self.tokenizer_max_length}."
+            )
+        if not 0.0 <= self.cfg_dropout < 1.0:
+            raise ValueError(f"`cfg_dropout` must be in [0, 1), got {self.cfg_dropout}.")
+        if self.cfg_scale < 0.0:
+            raise ValueError(f"`cfg_scale` must be >= 0, got {self.cfg_scale}.")
+        if self.dit_hidden_size % self.dit_num_heads:
+            raise ValueError(
+                f"`dit_hidden_size` ({self.dit_hidden_size}) must be divisible by `dit_num_heads` "
+                f"({self.dit_num_heads})."
+            )
+        for name, dim in (("perceptual_dim", self.perceptual_dim), ("llm hidden_size", self.cognitive_dim)):
+            if dim % self.memory_num_heads or dim % 4:
+                raise ValueError(
+                    f"{name} ({dim}) must be divisible by 4 (timestep encoding) and by "
+                    f"`memory_num_heads` ({self.memory_num_heads})."
+                )
+
+    def _apply_preset(self) -> None:
+        preset = PRESETS[self.preset]
+        if (
+            self.llm_config is None
+            and self.llm_name_or_path is not None
+            and (self.llm_name_or_path != preset["llm_name_or_path"])
+        ):
+            # A user-chosen LM: its architecture comes from its own config.json (local dir or hub).
+            from transformers import AutoConfig
+
+            self.llm_config = AutoConfig.from_pretrained(self.llm_name_or_path).to_dict()
+        for name, value in preset.items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        if self.tokenizer_name_or_path is None:
+            self.tokenizer_name_or_path = self.llm_name_or_path
+
+    # Derived sizes -------------------------------------------------------------------------------------
+
+    @property
+    def cognitive_dim(self) -> int:
+        """d_c: the LLM hidden size, i.e. the width of the cognitive token."""
+        from transformers import AutoConfig
+
+        return int(AutoConfig.for_model(**self.llm_config).hidden_size)
+
+    @property
+    def action_dim(self) -> int:
+        if self.action_feature is None:
+            raise ValueError("The policy has no 'action' output feature yet (set output_features).")
+        return int(self.action_feature.shape[0])
+
+    @property
+    def camera_key(self) -> str:
+        if self.image_key is not None:
+            return self.image_key
+        if not self.image_features:
+            raise ValueError("MemoryVLA needs a camera image, but input_features has no VISUAL feature.")
+        return next(iter(self.image_features))
+
+    # History window ------------------------------------------------------------------------------------
+
+    @property
+    def window_offsets(self) -> list[int]:
+        """Frame offsets of the window entries relative to the sample's frame, oldest first."""
+        return [-(self.memory_window - 1 - k) * self.memory_stride for k in range(self.memory_window)]
+
+    @property
+    def supervised_offsets(self) -> list[int]:
+        return self.window_offsets if self.loss_frames == "all" else [0]
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return self.window_offsets
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        # One chunk per supervised frame; overlapping chunks share the loaded actions.
+        return sorted({o + j for o in self.supervised_offsets for j in range(self.chunk_size)})
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    # LeRobot hooks -------------------------------------------------------------------------------------
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> None:
+        return None  # the paper trains with a constant learning rate
+
+    def validate_features(self) -> None:
+        if self.image_key is not None and self.image_key not in self.image_features:
+            raise ValueError(
+                f"`image_key` {self.image_key!r} is not a visual input feature; available: "
+                f"{sorted(self.image_features)}."
+            )
+        camera = self.input_features[self.camera_key]
+        if len(camera.shape) != 3 or camera.shape[0] != 3:
+            raise ValueError(
+                f"MemoryVLA needs an RGB image (3, H, W) at {self.camera_key!r}, got {camera.shape}."
+            )
+        if self.action_feature is None or len(self.action_feature.shape) != 1:
+            shape = None if self.action_feature is None else self.action_feature.shape
+            raise ValueError(f"MemoryVLA needs a 1-D 'action' output feature, got {shape}.")
+        if self.gripper_index is not None and not 0 <= self.gripper_index < self.action_dim:
+            raise ValueError(
+                f"`gripper_index` {self.gripper_index} is outside the action vector of size {self.action_dim}."
+            )
+
+
+def chunk_index_table(config: MemoryVLAConfig) -> list[list[int]]:
+    """For each supervised frame, the positions of its chunk's actions in the loaded action axis."""
+    position = {offset: i for i, offset in enumerate(config.action_delta_indices)}
+    return [[position[o + j] for j in range(config.chunk_size)] for o in config.supervised_offsets]

@@ -1,0 +1,354 @@
+"""Perceptual-Cognitive Memory Bank (PCMB), section 3.3 of the paper.
+
+State is data, modules are stateless: :class:`MemoryBank` holds one stream's entries for B independent
+rows (one per env) as fixed-size tensors plus a length per row; :class:`MemoryStream` maps
+``(bank, current tokens, timestep) -> (fused tokens, new bank)``; :class:`PerceptualCognitiveMemory`
+runs the two streams. The very same ``forward`` serves one inference call and one frame of the training
+scan over a history window.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import torch
+import torch.nn.functional as F
+from diffusers.models.embeddings import get_timestep_embedding
+from einops import rearrange, repeat
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class MemoryBank:
+    """One stream's bank: up to ``L`` entries of ``N`` tokens x ``D`` channels for each of ``B`` rows.
+
+    Slots ``[0, lengths[b])`` of row ``b`` hold its entries in temporal order; the other slots are empty
+    and masked out of retrieval (their content is irrelevant).
+    """
+
+    entries: Tensor  # [B, L, N, D]
+    timesteps: Tensor  # [B, L] float, the episode timestep of each entry
+    lengths: Tensor  # [B] int64, number of filled slots
+
+    @classmethod
+    def empty(cls, batch_size: int, capacity: int, num_tokens: int, dim: int, *, device=None, dtype=None):
+        return cls(
+            entries=torch.zeros(batch_size, capacity, num_tokens, dim, device=device, dtype=dtype),
+            timesteps=torch.zeros(batch_size, capacity, device=device),
+            lengths=torch.zeros(batch_size, dtype=torch.long, device=device),
+        )
+
+    @property
+    def batch_size(self) -> int:
+        return self.entries.shape[0]
+
+    @property
+    def capacity(self) -> int:
+        return self.entries.shape[1]
+
+    @property
+    def valid(self) -> Tensor:
+        """[B, L] bool: which slots hold an entry."""
+        slots = torch.arange(self.capacity, device=self.lengths.device)
+        return slots[None, :] < self.lengths[:, None]
+
+    def map(self, fn) -> MemoryBank:
+        """Apply ``fn`` to every tensor (detach, ``to(device)``, row indexing, ...)."""
+        return MemoryBank(**{f.name: fn(getattr(self, f.name)) for f in fields(self)})
+
+    def reset_rows(self, rows: Tensor) -> MemoryBank:
+        """Empty the rows where the [B] bool mask ``rows`` is True."""
+        return replace(self, lengths=torch.where(rows.to(self.lengths.device), 0, self.lengths))
+
+    def put_rows(self, index: Tensor, sub: MemoryBank) -> MemoryBank:
+        """Return a copy whose rows ``index`` are replaced by the rows of ``sub``."""
+        return MemoryBank(
+            **{f.name: getattr(self, f.name).index_copy(0, index, getattr(sub, f.name)) for f in fields(self)}
+        )
+
+
+@dataclass(frozen=True)
+class MemoryState:
+    """The PCMB of B env rows: one bank per stream that has memory (None for a stream without)."""
+
+    perceptual: MemoryBank | None
+    cognitive: MemoryBank | None
+
+    def _banks(self):
+        return {"perceptual": self.perceptual, "cognitive": self.cognitive}
+
+    @property
+    def batch_size(self) -> int:
+        banks = [b for b in self._banks().values() if b is not None]
+        return banks[0].batch_size if banks else 0
+
+    def map(self, fn) -> MemoryState:
+        return MemoryState(**{k: None if b is None else b.map(fn) for k, b in self._banks().items()})
+
+    def detach(self) -> MemoryState:
+        return self.map(Tensor.detach)
+
+    def to(self, device) -> MemoryState:
+        return self.map(lambda t: t.to(device))
+
+    def clone(self) -> MemoryState:
+        """A copy made of ordinary tensors (also turns inference-mode tensors into normal ones)."""
+        return self.map(Tensor.clone)
+
+    def select_rows(self, index: Tensor) -> MemoryState:
+        return self.map(lambda t: t.index_select(0, index.to(t.device)))
+
+    def put_rows(self, index: Tensor, sub: MemoryState) -> MemoryState:
+        return MemoryState(
+            **{
+                k: None if b is None else b.put_rows(index.to(b.lengths.device), getattr(sub, k))
+                for k, b in self._banks().items()
+            }
+        )
+
+    def reset_rows(self, rows: Tensor) -> MemoryState:
+        return MemoryState(**{k: None if b is None else b.reset_rows(rows) for k, b in self._banks().items()})
+
+    def state_dict(self) -> dict[str, Tensor]:
+        """Flat ``{"perceptual.entries": ..., ...}`` for torch.save / safetensors."""
+        out = {}
+        for name, bank in self._banks().items():
+            if bank is not None:
+                out.update({f"{name}.{f.name}": getattr(bank, f.name) for f in fields(bank)})
+        return out
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Tensor]) -> MemoryState:
+        def bank(name):
+            keys = [f.name for f in fields(MemoryBank)]
+            present = [f"{name}.{k}" in state for k in keys]
+            if not any(present):
+                return None
+            if not all(present):
+                missing = [f"{name}.{k}" for k, p in zip(keys, present, strict=True) if not p]
+                raise KeyError(f"Memory state is missing {missing}.")
+            return MemoryBank(**{k: state[f"{name}.{k}"] for k in keys})
+
+        return cls(perceptual=bank("perceptual"), cognitive=bank("cognitive"))
+
+
+class TimestepEncoder(nn.Module):
+    """TE(t): sinusoid ([cos, sin], max period 10000) of D/4 frequencies, then Linear -> SiLU -> Linear."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.frequency_dim = dim // 4
+        self.mlp = nn.Sequential(nn.Linear(self.frequency_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+    def forward(self, t: Tensor) -> Tensor:
+        freqs = get_timestep_embedding(
+            t.flatten(), self.frequency_dim, flip_sin_to_cos=True, downscale_freq_shift=0
+        )
+        freqs = freqs.to(self.mlp[0].weight.dtype)  # [B*L, D/4]
+        return self.mlp(freqs).unflatten(0, t.shape)  # [B, L, D]
+
+
+class RetrievalBlock(nn.Module):
+    """One retrieval layer: cross-attention from the current tokens to the bank, then an FFN, both post-LN.
+
+    With one head and no output projection this is exactly the authors' block (so their weights load).
+    """
+
+    def __init__(self, dim: int, num_heads: int = 1):
+        super().__init__()
+        self.num_heads = num_heads
+        self.q_proj = nn.Linear(dim, dim)
+        self.k_proj = nn.Linear(dim, dim)
+        self.v_proj = nn.Linear(dim, dim)
+        self.attn_norm = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+        self.ffn_norm = nn.LayerNorm(dim)
+
+    def forward(self, x: Tensor, keys: Tensor, values: Tensor, mask: Tensor) -> Tensor:
+        # x: [B, N, D] queries; keys/values: [B, M, D] flattened bank; mask: [B, M] bool (True = attend)
+        q = rearrange(self.q_proj(x), "b n (h d) -> b h n d", h=self.num_heads)
+        k = rearrange(self.k_proj(keys), "b m (h d) -> b h m d", h=self.num_heads)
+        v = rearrange(self.v_proj(values), "b m (h d) -> b h m d", h=self.num_heads)
+        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # [B, H, N, D/H]
+        x = self.attn_norm(x + rearrange(attn, "b h n d -> b n (h d)"))  # [B, N, D]
+        return self.ffn_norm(x + self.ffn(x))  # [B, N, D]
+
+
+class GateFusion(nn.Module):
+    """x~ = g * H + (1 - g) * x with g = sigmoid(W [x; H]); g starts near 0.5.
+
+    The authors' code computes s = sigmoid(proj([x; H])) as the weight of x; since 1 - sigmoid(z) =
+    sigmoid(-z), their ``proj`` converts to ours by negating its weight and bias.
+    """
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.proj = nn.Linear(2 * dim, dim)
+        nn.init.normal_(self.proj.weight, std=1e-3)
+        nn.init.zeros_(self.proj.bias)
+
+    def forward(self, x: Tensor, retrieved: Tensor) -> Tensor:
+        g = torch.sigmoid(self.proj(torch.cat([x, retrieved], dim=-1)))  # [B, N, D]
+        return g * retrieved + (1 - g) * x
+
+
+class MemoryStream(nn.Module):
+    """Retrieval, fusion and consolidation of one stream (perceptual or cognitive)."""
+
+    def __init__(
+        self,
+        dim: int,
+        num_tokens: int,
+        capacity: int,
+        num_layers: int = 2,
+        num_heads: int = 1,
+        timestep_encoding: bool = True,
+        fusion: str = "gate",
+        consolidation: str = "merge",
+        write: str = "raw",
+    ):
+        super().__init__()
+        self.dim, self.num_tokens, self.capacity = dim, num_tokens, capacity
+        self.consolidation, self.write_fused = consolidation, write == "fused"
+        self.retrieval_blocks = nn.ModuleList(RetrievalBlock(dim, num_heads) for _ in range(num_layers))
+        self.gate_fusion_blocks = GateFusion(dim) if fusion == "gate" else None
+        self.timestep_encoder = TimestepEncoder(dim) if timestep_encoding else None
+
+    def empty_bank(self, batch_size: int, *, device=None, dtype=None) -> MemoryBank:
+        return MemoryBank.empty(
+            batch_size, self.capacity, self.num_tokens, self.dim, device=device, dtype=dtype
+        )
+
+    def retrieve(self, bank: MemoryBank, x: Tensor) -> Tensor:
+        """H: what the current tokens x [B, N, D] read from the bank, through the retrieval layers."""
+        entries = bank.entries.to(x.dtype)  # [B, L, N, D]
+        keys = entries
+        if self.timestep_encoder is not None:
+            keys = entries + self.timestep_encoder(bank.timesteps)[:, :, None, :].to(x.dtype)  # [B, L, N, D]
+        keys = rearrange(keys, "b l n d -> b (l n) d")  # [B, L*N, D]
+        values = rearrange(entries, "b l n d -> b (l n) d")  # [B, L*N, D]
+        valid = bank.valid
+        # An empty row attends to its (zero) empty slots instead of nothing, which keeps the softmax
+        # finite; its result is discarded by `fuse`.
+        valid = valid | ~valid.any(dim=1, keepdim=True)  # [B, L]
+        mask = repeat(valid, "b l -> b (l n)", n=entries.shape[2])  # [B, L*N]
+        h = x
+        for block in self.retrieval_blocks:
+            h = block(h, keys, values, mask)  # [B, N, D]
+        return h
+
+    def fuse(self, x: Tensor, retrieved: Tensor, has_history: Tensor) -> Tensor:
+        if self.gate_fusion_blocks is not None:
+            fused = self.gate_fusion_blocks(x, retrieved)
+        else:
+            fused = (x + retrieved) / 2
+        return torch.where(has_history[:, None, None], fused, x)  # empty history: exactly x
+
+    def write(self, bank: MemoryBank, x: Tensor, t: Tensor, write_mask: Tensor) -> MemoryBank:
+        """Append x [B, N, D] at timestep t [B] to the rows where write_mask [B] is True, then consolidate."""
+        B, L = bank.batch_size, bank.capacity
+        x = x.detach().to(bank.entries.dtype)  # history carries no gradient
+        entries = torch.cat([bank.entries, torch.zeros_like(bank.entries[:, :1])], dim=1)  # [B, L+1, N, D]
+        times = torch.cat([bank.timesteps, torch.zeros_like(bank.timesteps[:, :1])], dim=1)  # [B, L+1]
+        slots = torch.arange(L + 1, device=x.device)
+        new_slot = (slots[None, :] == bank.lengths[:, None]) & write_mask[:, None]  # [B, L+1]
+        entries = torch.where(new_slot[:, :, None, None], x[:, None], entries)
+        times = torch.where(new_slot, t[:, None].to(times.dtype), times)
+        lengths = bank.lengths + write_mask.long()  # [B]
+
+        # Overflowing rows (L+1 entries) drop one slot: FIFO drops the oldest, merge replaces the most
+        # similar adjacent pair (i, i+1) by its average at position i (keeping t_i, the earlier one).
+        if self.consolidation == "fifo":
+            drop = torch.zeros(B, dtype=torch.long, device=x.device)  # [B]
+            keep = entries
+        else:
+            unit = F.normalize(entries.float(), dim=-1)  # [B, L+1, N, D]
+            similarity = (unit[:, :-1] * unit[:, 1:]).sum(-1).mean(-1)  # [B, L] cos of pair (i, i+1)
+            pair = similarity.argmax(dim=1)  # [B]
+            first = entries.gather(1, pair[:, None, None, None].expand(-1, 1, *entries.shape[2:]))
+            second = entries.gather(1, (pair + 1)[:, None, None, None].expand(-1, 1, *entries.shape[2:]))
+            is_pair = (slots == pair[:, None])[:, :, None, None]  # [B, L+1, 1, 1]
+            keep = torch.where(is_pair, (first + second) / 2, entries)
+            drop = pair + 1  # [B]
+        source = (
+            slots[None, :L] + (slots[None, :L] >= drop[:, None]).long()
+        )  # [B, L] slot read by each kept slot
+        consolidated = keep.gather(1, source[:, :, None, None].expand(-1, -1, *entries.shape[2:]))
+        consolidated_times = times.gather(1, source)
+        overflow = lengths > L  # [B]
+        return MemoryBank(
+            entries=torch.where(overflow[:, None, None, None], consolidated, entries[:, :L]),
+            timesteps=torch.where(overflow[:, None], consolidated_times, times[:, :L]),
+            lengths=lengths.clamp(max=L),
+        )
+
+    def forward(
+        self, bank: MemoryBank, x: Tensor, t: Tensor, write_mask: Tensor
+    ) -> tuple[Tensor, MemoryBank]:
+        """Read (before writing, so a frame never attends to itself), fuse, then write."""
+        fused = self.fuse(x, self.retrieve(bank, x), has_history=bank.lengths > 0)  # [B, N, D]
+        new_bank = self.write(bank, fused if self.write_fused else x, t, write_mask)
+        return fused, new_bank
+
+
+class PerceptualCognitiveMemory(nn.Module):
+    """The two-stream PCMB; a stream without memory passes its tokens through unchanged."""
+
+    def __init__(
+        self,
+        perceptual_dim: int,
+        num_perceptual_tokens: int,
+        cognitive_dim: int,
+        memory_type: str = "both",
+        capacity: int = 16,
+        num_layers: int = 2,
+        num_heads: int = 1,
+        timestep_encoding: bool = True,
+        fusion: str = "gate",
+        consolidation: str = "merge",
+        write: str = "raw",
+    ):
+        super().__init__()
+        common = dict(
+            capacity=capacity,
+            num_layers=num_layers,
+            num_heads=num_heads,
+            timestep_encoding=timestep_encoding,
+            fusion=fusion,
+            consolidation=consolidation,
+            write=write,
+        )
+        use_perceptual = memory_type in ("both", "perceptual")
+        use_cognitive = memory_type in ("both", "cognitive")
+        self.per_mem_bank = (
+            MemoryStream(perceptual_dim, num_perceptual_tokens, **common) if use_perceptual else None
+        )
+        self.cog_mem_bank = MemoryStream(cognitive_dim, 1, **common) if use_cognitive else None
+
+    def empty_state(self, batch_size: int, *, device=None, dtype=None) -> MemoryState:
+        def bank(stream):
+            return None if stream is None else stream.empty_bank(batch_size, device=device, dtype=dtype)
+
+        return MemoryState(perceptual=bank(self.per_mem_bank), cognitive=bank(self.cog_mem_bank))
+
+    def forward(
+        self, state: MemoryState, p: Tensor, c: Tensor, t: Tensor, write_mask: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, MemoryState]:
+        """One memory step.
+
+        Args:
+            state: banks of the B rows.
+            p: [B, N_p, d_p] current perceptual tokens.  c: [B, 1, d_c] current cognitive token.
+            t: [B] episode timestep of the current frame.
+            write_mask: [B] bool, rows whose frame is written (False for padding frames); default all.
+        Returns:
+            p~ [B, N_p, d_p], c~ [B, 1, d_c] and the new state.
+        """
+        if write_mask is None:
+            write_mask = torch.ones(p.shape[0], dtype=torch.bool, device=p.device)
+        perceptual = cognitive = None
+        if self.per_mem_bank is not None:
+            p, perceptual = self.per_mem_bank(state.perceptual, p, t, write_mask)
+        if self.cog_mem_bank is not None:
+            c, cognitive = self.cog_mem_bank(state.cognitive, c, t, write_mask)
+        return p, c, MemoryState(perceptual=perceptual, cognitive=cognitive)

@@ -1,0 +1,378 @@
+"""MemoryVLA as a LeRobot policy.
+
+The Perceptual-Cognitive Memory Bank is recurrent policy state: one bank row per env, one memory step per
+model call, cleared by ``reset()``. Training rebuilds the bank per sample from a history window of
+``memory_window`` frames loaded through the delta indices, scanning the window with the same memory step
+that inference uses.
+"""
+
+from __future__ import annotations
+
+import torch
+import torchvision.transforms.v2.functional as TF
+from einops import repeat
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from torch import Tensor, nn
+from torchvision.transforms import RandomResizedCrop
+
+from .action_expert import ActionExpert
+from .cognition import DinoSigLIPBackbone, VisionLanguageCognition, build_featurizer, build_llm
+from .configuration_memoryvla import MemoryVLAConfig, chunk_index_table
+from .ensemble import EnsembleState
+from .memory import MemoryState, PerceptualCognitiveMemory
+
+
+class MemoryVLA(nn.Module):
+    """The network: cognition -> PCMB -> action expert."""
+
+    def __init__(self, config: MemoryVLAConfig, load_pretrained_weights: bool = False):
+        super().__init__()
+        load = load_pretrained_weights
+        vision = DinoSigLIPBackbone(
+            build_featurizer(config.dino_backbone, config.dino_kwargs, config.dino_weights if load else None),
+            build_featurizer(
+                config.siglip_backbone, config.siglip_kwargs, config.siglip_weights if load else None
+            ),
+        )
+        llm = build_llm(config.llm_config, config.llm_name_or_path if load else None)
+        if config.gradient_checkpointing:
+            llm.gradient_checkpointing_enable()
+        self.cognition = VisionLanguageCognition(
+            vision, llm, config.perceptual_dim, config.perceptual_squeeze_dim
+        )
+        self.memory = PerceptualCognitiveMemory(
+            perceptual_dim=config.perceptual_dim,
+            num_perceptual_tokens=self.cognition.num_perceptual_tokens,
+            cognitive_dim=config.cognitive_dim,
+            memory_type=config.memory_type,
+            capacity=config.memory_length,
+            num_layers=config.n_retrieval_layers,
+            num_heads=config.memory_num_heads,
+            timestep_encoding=config.memory_timestep_encoding,
+            fusion=config.memory_fusion,
+            consolidation=config.memory_consolidation,
+            write=config.memory_write,
+        )
+        self.action_expert = ActionExpert(
+            action_dim=config.action_dim,
+            chunk_size=config.chunk_size,
+            cognitive_dim=config.cognitive_dim,
+            perceptual_dim=config.perceptual_dim,
+            hidden_size=config.dit_hidden_size,
+            depth=config.dit_depth,
+            num_heads=config.dit_num_heads,
+            mlp_ratio=config.dit_mlp_ratio,
+            perception_attention=config.perception_attention,
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule=config.beta_schedule,
+            repeated_diffusion_steps=config.repeated_diffusion_steps,
+            cfg_dropout=config.cfg_dropout,
+            clip_sample=config.clip_sample,
+        )
+        vision.requires_grad_(not config.freeze_vision_backbones)
+        llm.requires_grad_(not config.freeze_llm)
+
+    def window_loss(
+        self,
+        p: Tensor,
+        c: Tensor,
+        t: Tensor,
+        valid: Tensor,
+        chunks: Tensor,
+        chunk_pad: Tensor,
+        supervised: list[int],
+        **noise,
+    ) -> Tensor:
+        """Diffusion loss of the supervised frames of B history windows of W frames.
+
+        The bank starts empty and is built in temporal order; each frame reads the entries of the frames
+        before it (written detached), exactly as W successive inference calls would.
+
+        Args:
+            p: [B, W, N_p, d_p] and c: [B, W, 1, d_c] working-memory tokens of every frame.
+            t: [B, W] memory timesteps.  valid: [B, W] bool, False for padding before the episode start.
+            chunks: [B, S, T, A] target chunk of each supervised frame, chunk_pad: [B, S, T] bool.
+            supervised: the S window positions that get a loss.
+            noise: optional ``noise``/``timesteps``/``drop`` draws for ``ActionExpert.loss`` ([R, B*S, ...]).
+        Returns:
+            [B, S] loss per supervised frame.
+        """
+        B, W = valid.shape
+        state = self.memory.empty_state(B, device=p.device, dtype=p.dtype)
+        fused_p, fused_c = [], []
+        for k in range(W):
+            p_k, c_k, state = self.memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
+            if k in supervised:
+                fused_p.append(p_k)
+                fused_c.append(c_k)
+        fused_p = torch.stack(fused_p, dim=1).flatten(0, 1)  # [B*S, N_p, d_p]
+        fused_c = torch.stack(fused_c, dim=1).flatten(0, 1)  # [B*S, 1, d_c]
+        loss = self.action_expert.loss(
+            fused_p, fused_c, chunks.flatten(0, 1), chunk_pad.flatten(0, 1), **noise
+        )
+        return loss.view(B, len(supervised))  # [B, S]
+
+
+def augment_windows(images: Tensor) -> Tensor:
+    """The paper's training augmentation, drawn once per window and applied to all of its frames.
+
+    Random resized crop of 90% of the area (aspect 1), additive brightness +-0.2, contrast and
+    saturation x[0.8, 1.2], hue +-0.05, in this order. images: [B, W, 3, H, W] in [0, 1].
+    """
+    size = list(images.shape[-2:])
+    out = []
+    for window in images:  # [W, 3, H, W]
+        top, left, height, width = RandomResizedCrop.get_params(window, scale=(0.9, 0.9), ratio=(1.0, 1.0))
+        x = TF.resized_crop(window, top, left, height, width, size, antialias=True)
+        x = (x + torch.empty(()).uniform_(-0.2, 0.2).item()).clamp(0, 1)
+        x = TF.adjust_contrast(x, torch.empty(()).uniform_(0.8, 1.2).item())
+        x = TF.adjust_saturation(x, torch.empty(()).uniform_(0.8, 1.2).item())
+        x = TF.adjust_hue(x, torch.empty(()).uniform_(-0.05, 0.05).item())
+        out.append(x)
+    return torch.stack(out)
+
+
+class MemoryVLAPolicy(PreTrainedPolicy):
+    config_class = MemoryVLAConfig
+    name = "memoryvla"
+
+    def __init__(
+        self,
+        config: MemoryVLAConfig,
+        dataset_stats: dict | None = None,
+        dataset_meta=None,
+        load_pretrained_weights: bool = True,
+        **kwargs,
+    ):
+        """Build the policy; ``load_pretrained_weights`` loads the backbone/LLM weights named by the
+        config (False when the weights come from a MemoryVLA checkpoint instead)."""
+        super().__init__(config)
+        config.validate_features()
+        if config.fps is None and dataset_meta is not None:
+            config.fps = float(dataset_meta.fps)
+        self.config = config
+        self.model = MemoryVLA(config, load_pretrained_weights=load_pretrained_weights)
+        self.register_buffer("_chunk_index", torch.tensor(chunk_index_table(config)), persistent=False)
+        self._clear_state()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+        # All weights are in the checkpoint: do not fetch the backbones again, and load strictly.
+        kwargs.setdefault("load_pretrained_weights", False)
+        kwargs.setdefault("strict", True)
+        return super().from_pretrained(pretrained_name_or_path, **kwargs)
+
+    # Recurrent state ----------------------------------------------------------------------------------
+
+    def reset(self, env_ids: list[int] | Tensor | None = None) -> None:
+        """Start new episodes: clear memory bank, action queue and timestep counter.
+
+        ``env_ids``: rows to reset (the others keep their episodes going); None resets every row and
+        forgets the batch size.
+        """
+        if env_ids is None or self._memory is None:
+            self._clear_state()
+            return
+        rows = torch.zeros(self._calls.shape[0], dtype=torch.bool, device=self._calls.device)
+        rows[torch.as_tensor(env_ids, dtype=torch.long, device=rows.device)] = True
+        self._memory = self._memory.reset_rows(rows)
+        self._calls = torch.where(rows, 0, self._calls)
+        self._queue_pos = torch.where(rows, self.config.n_action_steps, self._queue_pos)
+        if self._ensemble is not None:
+            self._ensemble = self._ensemble.reset_rows(rows)
+
+    def _clear_state(self) -> None:
+        self._memory: MemoryState | None = None
+        self._calls: Tensor | None = None  # [B] model calls since each row's reset
+        self._action_queue: Tensor | None = None  # [B, n_action_steps, A]
+        self._queue_pos: Tensor | None = None  # [B] next queued action; n_action_steps means empty
+        self._ensemble: EnsembleState | None = None
+
+    def drop_queued_actions(self) -> None:
+        """Forget the queued actions (the next step queries the model) but keep the memory."""
+        if self._queue_pos is not None:
+            self._queue_pos = torch.full_like(self._queue_pos, self.config.n_action_steps)
+
+    @property
+    def memory_state(self) -> MemoryState | None:
+        return self._memory
+
+    def episode_state(self) -> dict[str, Tensor]:
+        """Tensors to resume the running episodes elsewhere: the banks and the call counters.
+
+        Queued actions are not included: a restored policy starts with a model call.
+        """
+        if self._memory is None:
+            return {}
+        return {**self._memory.state_dict(), "calls": self._calls}
+
+    def load_episode_state(self, state: dict[str, Tensor]) -> None:
+        device = next(self.parameters()).device
+        self.reset()
+        if not state:
+            return
+        if "calls" not in state:
+            raise KeyError(f"Episode state needs 'calls'; got keys {sorted(state)}.")
+        state = {k: v.to(device).clone() for k, v in state.items()}
+        self._calls = state.pop("calls")
+        self._memory = MemoryState.from_state_dict(state)
+        self._init_queues(self._calls.shape[0], device)
+
+    def _init_queues(self, batch_size: int, device) -> None:
+        A, n = self.config.action_dim, self.config.n_action_steps
+        self._action_queue = torch.zeros(batch_size, n, A, device=device)
+        self._queue_pos = torch.full((batch_size,), n, dtype=torch.long, device=device)
+        if self.config.action_ensemble:
+            self._ensemble = EnsembleState.empty(
+                batch_size, self.config.ensemble_horizon, self.config.chunk_size, A, device=device
+            )
+
+    def _ensure_state(self, batch_size: int, device) -> None:
+        if self._memory is None:
+            self._memory = self.model.memory.empty_state(batch_size, device=device)
+            self._calls = torch.zeros(batch_size, dtype=torch.long, device=device)
+            self._init_queues(batch_size, device)
+        elif self._calls.shape[0] != batch_size:
+            raise ValueError(
+                f"Batch size changed from {self._calls.shape[0]} to {batch_size} without reset(): the memory "
+                "bank holds one row per env. Call policy.reset() before starting a new batch of episodes."
+            )
+
+    # Inference ----------------------------------------------------------------------------------------
+
+    def _encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        images = batch[self.config.camera_key]
+        for key in (OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK):
+            if key not in batch:
+                raise KeyError(
+                    f"Batch has no {key!r}: run the MemoryVLA preprocessor (prompt tokenizer) first."
+                )
+        return self.model.cognition(images, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK])
+
+    @torch.no_grad()
+    def _model_call(self, batch: dict[str, Tensor], rows: Tensor | None = None, noise: Tensor | None = None):
+        """One model call for all rows, or for the rows ``rows`` only: a memory step and a sampled chunk."""
+        images = batch[self.config.camera_key]
+        if images.ndim != 4:
+            raise ValueError(
+                f"{self.config.camera_key!r} must be [B, 3, H, W] at inference, got {tuple(images.shape)}."
+            )
+        self._ensure_state(images.shape[0], images.device)
+        if rows is not None:
+            keys = (self.config.camera_key, OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK)
+            batch = {k: batch[k].index_select(0, rows) for k in keys}
+        p, c = self._encode(batch)
+        memory = self._memory if rows is None else self._memory.select_rows(rows)
+        calls = self._calls if rows is None else self._calls.index_select(0, rows)
+        p, c, memory = self.model.memory(memory, p, c, calls.float())
+        chunk = self.model.action_expert.sample(
+            p,
+            c,
+            num_inference_steps=self.config.num_inference_steps,
+            cfg_scale=self.config.cfg_scale,
+            noise=noise,
+        )  # [B or len(rows), T, A]
+        if rows is None:
+            self._memory, self._calls = memory, calls + 1
+        else:
+            self._memory = self._memory.put_rows(rows, memory)
+            self._calls = self._calls.index_copy(0, rows, calls + 1)
+        return chunk
+
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """[B, chunk_size, A] normalised actions for the current observation; one memory step."""
+        return self._model_call(batch, noise=kwargs.get("noise"))
+
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """[B, A]: the next queued action; the model is called whenever a row's queue runs empty."""
+        if self.config.action_ensemble:
+            chunk = self._model_call(batch, noise=kwargs.get("noise"))
+            action, self._ensemble = self._ensemble.step(chunk, self.config.ensemble_alpha)
+            return action
+        images = batch[self.config.camera_key]
+        self._ensure_state(images.shape[0], images.device)
+        n = self.config.n_action_steps
+        empty = self._queue_pos >= n  # [B]
+        if empty.any():
+            rows = None if empty.all() else empty.nonzero().squeeze(1)
+            chunk = self._model_call(batch, rows, noise=kwargs.get("noise"))[:, :n]  # [B', n, A]
+            if rows is None:
+                self._action_queue = chunk.to(self._action_queue.dtype)
+            else:
+                self._action_queue = self._action_queue.index_copy(
+                    0, rows, chunk.to(self._action_queue.dtype)
+                )
+            self._queue_pos = torch.where(empty, 0, self._queue_pos)
+        batch_index = torch.arange(self._queue_pos.shape[0], device=self._queue_pos.device)
+        action = self._action_queue[batch_index, self._queue_pos]  # [B, A]
+        self._queue_pos = self._queue_pos + 1
+        return action
+
+    # Training -----------------------------------------------------------------------------------------
+
+    def _window_timesteps(self, batch: dict[str, Tensor]) -> Tensor:
+        """[B, W] memory timesteps: absolute frame index in the episode / memory_stride."""
+        if "timestamp" not in batch:
+            raise KeyError("Training batch has no 'timestamp' (needed for the memory timesteps).")
+        if self.config.fps is None:
+            raise ValueError("`fps` is unknown: build the policy with dataset_meta or set --policy.fps.")
+        frame = torch.round(batch["timestamp"].float() * self.config.fps)  # [B]
+        offsets = torch.tensor(self.config.window_offsets, device=frame.device, dtype=frame.dtype)
+        return (frame[:, None] + offsets) / self.config.memory_stride  # [B, W]
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean", **noise) -> tuple[Tensor, dict]:
+        """Diffusion loss over history windows (see ``MemoryVLA.window_loss``).
+
+        ``reduction="none"`` returns the per-sample loss [B] (LeRobot's sample weighting).
+        """
+        key = self.config.camera_key
+        images = batch[key]  # [B, W, 3, H, W]
+        if images.ndim == 4:
+            images = images[:, None]
+        B, W = images.shape[:2]
+        if self.config.memory_window != W:
+            raise ValueError(
+                f"{key!r} has {W} frames per sample but memory_window is {self.config.memory_window}; "
+                "build the dataset with the policy's delta indices."
+            )
+        pad_key = f"{key}_is_pad"
+        pad = batch[pad_key].reshape(B, W) if pad_key in batch else torch.zeros(B, W, dtype=torch.bool)
+        valid = ~pad.to(images.device)  # [B, W]
+        if self.training and self.config.augment_images:
+            images = augment_windows(images)
+        tokens = repeat(batch[OBS_LANGUAGE_TOKENS], "b s -> (b w) s", w=W)
+        mask = repeat(batch[OBS_LANGUAGE_ATTENTION_MASK], "b s -> (b w) s", w=W)
+        p, c = self.model.cognition(images.flatten(0, 1), tokens, mask)  # [B*W, N_p, d_p], [B*W, 1, d_c]
+        p, c = p.unflatten(0, (B, W)), c.unflatten(0, (B, W))
+
+        actions = batch[ACTION]  # [B, T_loaded, A]
+        action_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(actions.shape[:2], dtype=torch.bool))
+        chunks = actions[:, self._chunk_index]  # [B, S, T, A]
+        chunk_pad = action_pad.to(actions.device)[:, self._chunk_index]  # [B, S, T]
+        supervised = [self.config.window_offsets.index(o) for o in self.config.supervised_offsets]
+        losses = self.model.window_loss(
+            p, c, self._window_timesteps(batch), valid, chunks, chunk_pad, supervised, **noise
+        )  # [B, S]
+        weight = valid[:, supervised].float()  # padding frames get no loss
+        per_sample = (losses * weight).sum(1) / weight.sum(1).clamp(min=1)  # [B]
+        info = {"memory_frames": valid.float().sum(1).mean().item()}
+        if reduction == "none":
+            return per_sample, info
+        return per_sample.mean(), info
+
+    def get_optim_params(self) -> list[dict]:
+        """Parameter groups: vision backbones and LLM get their own learning rate when configured."""
+        cognition = self.model.cognition
+        groups = [
+            (list(cognition.vision_backbone.parameters()), self.config.vision_lr),
+            (list(cognition.llm.parameters()), self.config.llm_lr),
+        ]
+        grouped = {id(p) for params, _ in groups for p in params}
+        groups.append(([p for p in self.parameters() if id(p) not in grouped], None))
+        out = []
+        for params, lr in groups:
+            params = [p for p in params if p.requires_grad]
+            if params:
+                out.append({"params": params} if lr is None else {"params": params, "lr": lr})
+        return out

@@ -1,0 +1,279 @@
+"""Pre- and post-processors of the MemoryVLA policy.
+
+Preprocessor: rename -> batch -> Prismatic prompt + tokenizer -> device -> resize the camera image ->
+normalise (actions: 1st/99th percentiles to [-1, 1]) -> clip actions to [-1, 1].
+Postprocessor: clip -> unnormalise -> snap the gripper to its open/closed value -> cpu.
+
+Every step is registered, so ``lerobot-eval --policy.path=<checkpoint>`` rebuilds the pipelines from
+the saved JSON. The tokenizer travels inside the preprocessor's state file, so a checkpoint never needs
+the tokenizer's source (hub or local directory) again.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torchvision.transforms.v2.functional as TF
+from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.lerobot_types import EnvTransition, TransitionKey
+from lerobot.processor import (
+    ObservationProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStep,
+    ProcessorStepRegistry,
+    TokenizerProcessorStep,
+)
+from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+from lerobot.utils.constants import ACTION
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+from torch import Tensor
+from torchvision.transforms import InterpolationMode
+from transformers import AutoTokenizer, PreTrainedTokenizerFast
+
+from .configuration_memoryvla import MemoryVLAConfig
+
+PROMPT_TEMPLATE = "In: What action should the robot take to {}?\nOut: "
+
+
+def build_byte_level_tokenizer() -> PreTrainedTokenizerFast:
+    """The tiny preset's tokenizer: one token per UTF-8 byte plus <s>, </s>, <pad> (259 ids), made offline."""
+    alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
+    backend = Tokenizer(models.BPE(vocab={ch: i for i, ch in enumerate(alphabet)}, merges=[]))
+    backend.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
+    backend.decoder = decoders.ByteLevel()
+    return PreTrainedTokenizerFast(
+        tokenizer_object=backend, bos_token="<s>", eos_token="</s>", pad_token="<pad>"
+    )
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="memoryvla_prompt_tokenizer")
+class MemoryVLAPromptTokenizerStep(TokenizerProcessorStep):
+    """Tokenises ``In: What action should the robot take to {task.lower()}?\\nOut: `` as
+    ``[BOS, prompt..., EOS, pad...]`` (right padding to ``max_length``; a long prompt is cut, EOS kept).
+
+    The cognitive token is read at EOS, so EOS is always present. Tokenizers without BOS use EOS in
+    its place and those without a pad token pad with EOS (pads are masked). Any HF fast tokenizer works
+    (``tokenizer_name``: hub id or local directory, or a ``tokenizer`` object); its serialised form and
+    special ids are the step's state.
+    """
+
+    max_length: int = 64
+    _backend: Tokenizer | None = field(default=None, init=False, repr=False)
+    _special_ids: tuple[int, int, int] | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self):
+        if self.padding_side != "right" or self.padding != "max_length":
+            raise ValueError(
+                "MemoryVLA prompts are right-padded to max_length; other padding is not supported."
+            )
+        if self.max_length < 3:
+            raise ValueError(f"max_length must hold BOS, a prompt and EOS, got {self.max_length}.")
+        source = self.tokenizer
+        if source is None and self.tokenizer_name is not None:
+            source = AutoTokenizer.from_pretrained(self.tokenizer_name)
+        if source is not None:
+            self._adopt(source)
+
+    def _adopt(self, tokenizer) -> None:
+        backend = getattr(tokenizer, "backend_tokenizer", None)
+        if backend is None:
+            raise TypeError(
+                f"MemoryVLA needs a fast (tokenizers-backed) tokenizer, got {type(tokenizer).__name__}."
+            )
+        if tokenizer.eos_token_id is None:
+            raise ValueError(
+                f"Tokenizer {type(tokenizer).__name__} has no EOS token; MemoryVLA reads the cognitive token at EOS."
+            )
+        eos = tokenizer.eos_token_id
+        bos = eos if tokenizer.bos_token_id is None else tokenizer.bos_token_id
+        pad = eos if tokenizer.pad_token_id is None else tokenizer.pad_token_id
+        self._backend = Tokenizer.from_str(backend.to_str())
+        self._special_ids = (bos, eos, pad)
+
+    def _tokenize_text(self, text: str | list[str]) -> dict[str, Tensor]:
+        if self._backend is None:
+            raise RuntimeError(
+                "MemoryVLAPromptTokenizerStep has no tokenizer: give one or load the step's state."
+            )
+        texts = [text] if isinstance(text, str) else list(text)
+        bos, eos, pad = self._special_ids
+        prompts = [PROMPT_TEMPLATE.format(t.lower()) for t in texts]
+        encodings = self._backend.encode_batch(prompts, add_special_tokens=False)
+        input_ids = torch.full((len(texts), self.max_length), pad, dtype=torch.long)
+        attention_mask = torch.zeros((len(texts), self.max_length), dtype=torch.long)
+        for row, encoding in enumerate(encodings):
+            ids = [bos, *encoding.ids[: self.max_length - 2], eos]
+            input_ids[row, : len(ids)] = torch.tensor(ids)
+            attention_mask[row, : len(ids)] = 1
+        return {"input_ids": input_ids, "attention_mask": attention_mask}
+
+    def get_config(self) -> dict[str, Any]:
+        return {"max_length": self.max_length, "task_key": self.task_key}
+
+    def state_dict(self) -> dict[str, Tensor]:
+        if self._backend is None:
+            return {}
+        serialised = bytearray(self._backend.to_str().encode("utf-8"))
+        return {
+            "tokenizer_json": torch.frombuffer(serialised, dtype=torch.uint8).clone(),
+            "special_token_ids": torch.tensor(self._special_ids, dtype=torch.long),
+        }
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        missing = {"tokenizer_json", "special_token_ids"} - set(state)
+        if missing:
+            raise KeyError(f"Prompt tokenizer state is missing {sorted(missing)}.")
+        self._backend = Tokenizer.from_str(bytes(state["tokenizer_json"].tolist()).decode("utf-8"))
+        bos, eos, pad = state["special_token_ids"].tolist()
+        self._special_ids = (bos, eos, pad)
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="memoryvla_resize_image")
+class MemoryVLAResizeImageStep(ObservationProcessorStep):
+    """Resizes the model's camera image ([..., 3, H, W] in [0, 1], any leading dims) to size x size."""
+
+    image_key: str = "observation.image"
+    size: int = 224
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if self.image_key not in observation:
+            raise KeyError(f"Camera {self.image_key!r} not in the observation (keys: {sorted(observation)}).")
+        image = observation[self.image_key]
+        if tuple(image.shape[-2:]) != (self.size, self.size):
+            image = TF.resize(
+                image, [self.size, self.size], interpolation=InterpolationMode.BICUBIC, antialias=True
+            )
+            image = image.clamp(0.0, 1.0)
+        return {**observation, self.image_key: image}
+
+    def get_config(self) -> dict[str, Any]:
+        return {"image_key": self.image_key, "size": self.size}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        observation = features.get(PipelineFeatureType.OBSERVATION, {})
+        if self.image_key in observation:
+            observation[self.image_key] = PolicyFeature(
+                type=FeatureType.VISUAL, shape=(3, self.size, self.size)
+            )
+        return features
+
+
+class _PolicyActionStep(ProcessorStep):
+    """Transforms the transition's action when it has one (the preprocessor sees none at inference)."""
+
+    def transform(self, action: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        action = transition.get(TransitionKey.ACTION)
+        if action is None:
+            return transition
+        new_transition = transition.copy()
+        new_transition[TransitionKey.ACTION] = self.transform(action)
+        return new_transition
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="memoryvla_clip_action")
+class MemoryVLAClipActionStep(_PolicyActionStep):
+    """Clips normalised actions to [low, high] (the 1%/99% outliers of the quantile normalisation)."""
+
+    low: float = -1.0
+    high: float = 1.0
+
+    def transform(self, action: Tensor) -> Tensor:
+        return action.clamp(self.low, self.high)
+
+    def get_config(self) -> dict[str, Any]:
+        return {"low": self.low, "high": self.high}
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="memoryvla_binarize_gripper")
+class MemoryVLABinarizeGripperStep(_PolicyActionStep):
+    """Snaps action[..., index] to ``low`` or ``high`` (the dataset's open/closed values), at their midpoint."""
+
+    index: int = 6
+    low: float = 0.0
+    high: float = 1.0
+
+    def transform(self, action: Tensor) -> Tensor:
+        if action.shape[-1] <= self.index:
+            raise ValueError(f"Gripper index {self.index} is outside actions of size {action.shape[-1]}.")
+        action = action.clone()
+        gripper = action[..., self.index]
+        action[..., self.index] = torch.where(gripper >= (self.low + self.high) / 2, self.high, self.low)
+        return action
+
+    def get_config(self) -> dict[str, Any]:
+        return {"index": self.index, "low": self.low, "high": self.high}
+
+
+def _gripper_range(stats: dict | None, index: int) -> tuple[float, float]:
+    if not stats or ACTION not in stats or "min" not in stats[ACTION]:
+        return 0.0, 1.0  # the paper's convention: 0 open, 1 closed
+    return float(np.asarray(stats[ACTION]["min"])[index]), float(np.asarray(stats[ACTION]["max"])[index])
+
+
+def _without_gripper_normalisation(stats: dict, index: int) -> dict:
+    """Stats under which the quantile normalisation is the identity on the gripper dimension."""
+    stats = copy.deepcopy(stats)
+    action = stats[ACTION]
+    for name, value in (("q01", -1.0), ("q99", 1.0)):
+        array = np.array(
+            action[name].cpu() if isinstance(action[name], Tensor) else action[name], dtype=np.float64
+        )
+        array[index] = value
+        action[name] = array
+    return stats
+
+
+def make_memoryvla_pre_post_processors(
+    config: MemoryVLAConfig,
+    dataset_stats: dict[str, dict[str, Any]] | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    norm_stats = dataset_stats
+    gripper = config.gripper_index
+    if gripper is not None and not config.normalize_gripper and dataset_stats and ACTION in dataset_stats:
+        norm_stats = _without_gripper_normalisation(dataset_stats, gripper)
+    steps = make_default_policy_processor_steps(config, norm_stats)
+    if config.tokenizer_name_or_path is None:
+        tokenizer = MemoryVLAPromptTokenizerStep(
+            tokenizer=build_byte_level_tokenizer(), max_length=config.tokenizer_max_length
+        )
+    else:
+        tokenizer = MemoryVLAPromptTokenizerStep(
+            tokenizer_name=config.tokenizer_name_or_path, max_length=config.tokenizer_max_length
+        )
+    input_steps = [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        tokenizer,
+        steps.to_device,
+        MemoryVLAResizeImageStep(image_key=config.camera_key, size=config.image_size),
+        steps.normalize,
+        MemoryVLAClipActionStep(),
+    ]
+    output_steps: list[ProcessorStep] = [MemoryVLAClipActionStep(), steps.unnormalize]
+    if gripper is not None and config.binarize_gripper:
+        low, high = _gripper_range(dataset_stats, gripper)
+        output_steps.append(MemoryVLABinarizeGripperStep(index=gripper, low=low, high=high))
+    output_steps.append(steps.to_cpu)
+    return make_policy_processor_pipelines(input_steps, output_steps)

@@ -1,0 +1,146 @@
+"""Test helpers: tiny MemoryVLA configs/policies, synthetic batches and local LeRobotDatasets.
+
+Nothing here downloads anything: backbones are random-init timm models, the LLM is a tiny LLaMA, the
+tokenizer is the built-in byte-level one, and datasets are written to tmp directories.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_policy_memoryvla import MemoryVLAConfig, MemoryVLAPolicy, make_memoryvla_pre_post_processors
+
+IMAGE_KEY = "observation.image"
+
+# Dataset schemas of the benchmarks we target: camera key, image size, state and action sizes, fps.
+SCHEMAS = {
+    "libero": {"camera": "observation.images.image", "size": 256, "state": 8, "action": 7, "fps": 10},
+    "bridge": {"camera": "observation.images.image_0", "size": 256, "state": 8, "action": 7, "fps": 5},
+    "pusht": {"camera": "observation.image", "size": 96, "state": 2, "action": 2, "fps": 10},
+}
+
+
+def make_config(action_dim: int = 7, image_size: int = 64, **overrides) -> MemoryVLAConfig:
+    """A tiny-preset config with one camera and a `action_dim` action."""
+    overrides.setdefault("memory_window", 4)
+    overrides.setdefault("memory_length", 4)
+    overrides.setdefault("n_action_steps", 4)
+    overrides.setdefault("chunk_size", 8)
+    overrides.setdefault("num_inference_steps", 3)
+    config = MemoryVLAConfig(preset="tiny", device="cpu", fps=10.0, **overrides)
+    config.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size))}
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (action_dim,))}
+    return config
+
+
+def make_policy(seed: int = 0, untrained_output: bool = False, **overrides) -> MemoryVLAPolicy:
+    """A tiny policy. Its DiT output layers (zero at init, which makes every action equal) get small
+    random weights unless `untrained_output`, so that actions depend on the observations and memory."""
+    torch.manual_seed(seed)
+    policy = MemoryVLAPolicy(make_config(**overrides), load_pretrained_weights=False)
+    if not untrained_output:
+        net = policy.model.action_expert.net
+        zero_init = [net.final_layer.linear] + [
+            b.per_attn.out_proj for b in net.blocks if b.per_attn is not None
+        ]
+        with torch.no_grad():
+            for layer in zero_init:
+                layer.weight.normal_(std=0.1)
+                layer.bias.normal_(std=0.1)
+    return policy
+
+
+def observation_batch(
+    config: MemoryVLAConfig, batch_size: int = 2, seed: int = 0, tasks: list[str] | None = None
+):
+    """A raw (unprocessed) inference observation, as lerobot-eval hands it to the preprocessor."""
+    g = torch.Generator().manual_seed(seed)
+    size = config.input_features[IMAGE_KEY].shape[-1]
+    return {
+        IMAGE_KEY: torch.rand(batch_size, 3, size, size, generator=g),
+        "task": tasks or [f"pick up block {i}" for i in range(batch_size)],
+    }
+
+
+def training_batch(config: MemoryVLAConfig, batch_size: int = 2, seed: int = 0, pad_frames: int = 0):
+    """A raw training batch with a history window, as lerobot-train hands it to the preprocessor."""
+    g = torch.Generator().manual_seed(seed)
+    size = config.input_features[IMAGE_KEY].shape[-1]
+    W, A = config.memory_window, config.action_dim
+    n_actions = len(config.action_delta_indices)
+    pad = torch.zeros(batch_size, W, dtype=torch.bool)
+    pad[:, :pad_frames] = True
+    return {
+        IMAGE_KEY: torch.rand(batch_size, W, 3, size, size, generator=g),
+        f"{IMAGE_KEY}_is_pad": pad,
+        "action": torch.rand(batch_size, n_actions, A, generator=g) * 2 - 1,
+        "action_is_pad": torch.zeros(batch_size, n_actions, dtype=torch.bool),
+        "timestamp": torch.full((batch_size,), 3.0),
+        "task": [f"task {i}" for i in range(batch_size)],
+    }
+
+
+def action_stats(action_dim: int) -> dict:
+    return {
+        "action": {
+            "min": -np.ones(action_dim),
+            "max": np.ones(action_dim),
+            "mean": np.zeros(action_dim),
+            "std": np.ones(action_dim),
+            "q01": -np.ones(action_dim),
+            "q99": np.ones(action_dim),
+        }
+    }
+
+
+def processors(config: MemoryVLAConfig, stats: dict | None = None):
+    return make_memoryvla_pre_post_processors(config, stats or action_stats(config.action_dim))
+
+
+def write_dataset(
+    root: Path,
+    schema: str = "libero",
+    episodes: int = 2,
+    length: int = 12,
+    seed: int = 0,
+    use_videos: bool = True,
+):
+    """A LeRobotDataset with the camera/state/action layout of `schema` and random content."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    spec = SCHEMAS[schema]
+    size = spec["size"]
+    camera = {
+        "dtype": "video" if use_videos else "image",
+        "shape": (size, size, 3),
+        "names": ["height", "width", "channels"],
+    }
+    features = {
+        spec["camera"]: camera,
+        "observation.state": {"dtype": "float32", "shape": (spec["state"],), "names": None},
+        "action": {"dtype": "float32", "shape": (spec["action"],), "names": None},
+    }
+    dataset = LeRobotDataset.create(
+        f"local/{schema}", fps=spec["fps"], features=features, root=root, use_videos=use_videos
+    )
+    rng = np.random.default_rng(seed)
+    for episode in range(episodes):
+        for _ in range(length):
+            action = rng.uniform(-1, 1, spec["action"]).astype(np.float32)
+            if spec["action"] == 7:
+                action[6] = float(rng.random() > 0.5)  # a binary gripper
+            dataset.add_frame(
+                {
+                    spec["camera"]: rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
+                    "observation.state": rng.standard_normal(spec["state"]).astype(np.float32),
+                    "action": action,
+                    "task": f"Put the block in bowl {episode}",
+                }
+            )
+        dataset.save_episode()
+    dataset.finalize()
+    return dataset

@@ -1,0 +1,124 @@
+"""The plugin through LeRobot's own entry points: discovery, lerobot-train, resume, lerobot-eval."""
+
+import importlib.metadata
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.processor import ProcessorStepRegistry
+
+from helpers import write_dataset
+
+BIN = Path(sys.executable).parent
+TINY_TRAIN = [
+    "--policy.type=memoryvla",
+    "--policy.preset=tiny",
+    "--policy.device=cpu",
+    "--policy.memory_window=3",
+    "--policy.n_action_steps=4",
+    "--policy.chunk_size=8",
+    "--batch_size=2",
+    "--num_workers=0",
+    "--log_freq=1",
+    "--wandb.enable=false",
+]
+
+
+def run(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
+    result = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
+    assert result.returncode == 0, (
+        f"{' '.join(args)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+    )
+    return result
+
+
+def test_import_registers_the_policy_and_processor_steps():
+    import lerobot_policy_memoryvla  # noqa: F401
+
+    assert "memoryvla" in PreTrainedConfig.get_known_choices()
+    for name in (
+        "memoryvla_prompt_tokenizer",
+        "memoryvla_resize_image",
+        "memoryvla_clip_action",
+        "memoryvla_binarize_gripper",
+    ):
+        assert ProcessorStepRegistry.get(name) is not None
+
+
+def test_distribution_name_is_discoverable_by_lerobot():
+    # lerobot imports every installed distribution whose name starts with "lerobot_policy_".
+    names = {d.metadata["Name"] for d in importlib.metadata.distributions()}
+    assert "lerobot_policy_memoryvla" in names
+
+
+def test_lerobot_train_help_lists_memoryvla_fields():
+    out = run(str(BIN / "lerobot-train"), "--policy.type=memoryvla", "--help").stdout
+    for field in ("memory_length", "memory_type", "memory_consolidation", "preset", "cfg_scale"):
+        assert f"--policy.{field}" in out
+
+
+def checkpoint(output_dir: Path, step: str = "last") -> Path:
+    return output_dir / "checkpoints" / step / "pretrained_model"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("schema", ["libero", "bridge"])
+def test_lerobot_train_saves_and_resumes(tmp_path, schema):
+    write_dataset(tmp_path / "data", schema, episodes=2, length=10)
+    out = tmp_path / "train"
+    common = [f"--dataset.repo_id=local/{schema}", f"--dataset.root={tmp_path / 'data'}"]
+    run(str(BIN / "lerobot-train"), *TINY_TRAIN, *common, "--steps=3", "--save_freq=3", f"--output_dir={out}")
+    model_dir = checkpoint(out)
+    files = {f.name for f in model_dir.iterdir()}
+    assert {
+        "config.json",
+        "model.safetensors",
+        "train_config.json",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    } <= files
+    assert any("prompt_tokenizer" in f for f in files)  # the tokenizer travels with the checkpoint
+    assert json.loads((model_dir / "config.json").read_text())["type"] == "memoryvla"
+    result = run(
+        str(BIN / "lerobot-train"),
+        f"--config_path={model_dir / 'train_config.json'}",
+        "--resume=true",
+        "--steps=5",
+    )
+    assert "Resuming" in result.stdout + result.stderr
+    assert (out / "checkpoints" / "000005" / "pretrained_model" / "model.safetensors").exists()
+
+
+@pytest.mark.slow
+def test_lerobot_eval_runs_a_trained_checkpoint_on_pusht(tmp_path):
+    write_dataset(tmp_path / "data", "pusht", episodes=2, length=10)
+    out = tmp_path / "train"
+    run(
+        str(BIN / "lerobot-train"),
+        *TINY_TRAIN,
+        "--dataset.repo_id=local/pusht",
+        f"--dataset.root={tmp_path / 'data'}",
+        "--steps=2",
+        "--save_freq=2",
+        f"--output_dir={out}",
+    )
+    eval_dir = tmp_path / "eval"
+    run(
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={checkpoint(out)}",
+        "--policy.device=cpu",
+        "--env.type=pusht",
+        "--env.episode_length=40",
+        "--eval.n_episodes=2",
+        "--eval.batch_size=2",
+        "--eval.use_async_envs=false",
+        f"--output_dir={eval_dir}",
+    )
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2
+    assert len(info["per_task"][0]["metrics"]["successes"]) == 2

@@ -1,0 +1,137 @@
+"""MemoryVLAConfig: presets, validation, history-window delta indices, paper-size parameter counts."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+from lerobot.configs.policies import PreTrainedConfig
+
+from helpers import make_config
+from lerobot_policy_memoryvla import MemoryVLAConfig
+from lerobot_policy_memoryvla.configuration_memoryvla import PRESETS, chunk_index_table
+from lerobot_policy_memoryvla.summary import summarize
+
+
+def test_defaults_follow_the_paper():
+    config = MemoryVLAConfig(device="cpu")
+    assert config.preset == "paper" and config.type == "memoryvla"
+    assert (config.chunk_size, config.n_action_steps, config.memory_length) == (16, 8, 16)
+    assert (config.num_inference_steps, config.cfg_scale, config.repeated_diffusion_steps) == (10, 1.5, 4)
+    assert (config.dit_hidden_size, config.dit_depth, config.dit_num_heads) == (1024, 24, 16)
+    assert config.cognitive_dim == 4096 and config.perceptual_dim == 256
+    assert config.memory_stride == 8  # one window entry per model call
+    optimizer = config.get_optimizer_preset()
+    assert (optimizer.lr, optimizer.weight_decay, optimizer.grad_clip_norm) == (2e-5, 0.0, 1.0)
+    assert config.get_scheduler_preset() is None
+    assert config.push_to_hub is False
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_presets_fill_only_unset_fields(preset):
+    config = MemoryVLAConfig(preset=preset, device="cpu", dit_depth=3)
+    assert config.dit_depth == 3
+    for name, value in PRESETS[preset].items():
+        if name != "dit_depth":
+            assert getattr(config, name) == value
+
+
+def test_saved_config_round_trips(tmp_path):
+    config = make_config(memory_type="perceptual", memory_consolidation="fifo")
+    config.save_pretrained(tmp_path)
+    loaded = PreTrainedConfig.from_pretrained(tmp_path)
+    assert isinstance(loaded, MemoryVLAConfig)
+    for name in ("memory_type", "memory_consolidation", "llm_config", "dino_kwargs", "memory_window", "fps"):
+        assert getattr(loaded, name) == getattr(config, name)
+    assert json.loads((tmp_path / "config.json").read_text())["type"] == "memoryvla"
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"memory_type": "episodic"}, "memory_type"),
+        ({"memory_fusion": "concat"}, "memory_fusion"),
+        ({"memory_consolidation": "lru"}, "memory_consolidation"),
+        ({"memory_write": "both"}, "memory_write"),
+        ({"loss_frames": "some"}, "loss_frames"),
+        ({"preset": "huge"}, "preset"),
+        ({"memory_length": 0}, "memory_length"),
+        ({"n_action_steps": 20}, "n_action_steps"),
+        ({"cfg_dropout": 1.0}, "cfg_dropout"),
+        ({"dit_num_heads": 3}, "dit_hidden_size"),
+        ({"memory_num_heads": 3}, "memory_num_heads"),
+        ({"memory_stride": 0}, "memory_stride"),
+        ({"llm_config": {"hidden_size": 8}}, "model_type"),
+    ],
+)
+def test_invalid_values_name_the_field(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        MemoryVLAConfig(**{"preset": "tiny", "device": "cpu", **overrides})
+
+
+def test_feature_validation():
+    config = make_config(image_key="observation.images.wrist")
+    with pytest.raises(ValueError, match="observation.images.wrist"):
+        config.validate_features()
+    config = make_config(action_dim=2, gripper_index=6)
+    with pytest.raises(ValueError, match="gripper_index"):
+        config.validate_features()
+
+
+def test_history_window_delta_indices():
+    config = make_config(memory_window=4, n_action_steps=3, chunk_size=5)
+    assert config.memory_stride == 3
+    assert config.observation_delta_indices == [-9, -6, -3, 0]
+    # Every window frame's chunk is loaded; overlapping chunks share actions.
+    assert config.action_delta_indices == list(range(-9, 5))
+    table = chunk_index_table(config)
+    for offset, row in zip(config.window_offsets, table, strict=True):
+        assert [config.action_delta_indices[i] for i in row] == list(range(offset, offset + 5))
+    last = make_config(memory_window=4, n_action_steps=3, chunk_size=5, loss_frames="last")
+    assert last.action_delta_indices == list(range(5))
+    sparse = make_config(memory_window=2, memory_stride=10, chunk_size=4, n_action_steps=2)
+    assert sparse.action_delta_indices == [-10, -9, -8, -7, 0, 1, 2, 3]
+    assert make_config(action_ensemble=True, ensemble_horizon=2).memory_stride == 1
+
+
+def test_llm_architecture_is_read_from_a_local_model(tmp_path):
+    from transformers import AutoConfig
+
+    qwen = dict(
+        hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, vocab_size=300
+    )
+    AutoConfig.for_model(model_type="qwen2", **qwen).save_pretrained(tmp_path)
+    config = MemoryVLAConfig(preset="tiny", device="cpu", llm_name_or_path=str(tmp_path))
+    assert config.llm_config["model_type"] == "qwen2" and config.cognitive_dim == 32
+    assert config.tokenizer_name_or_path == str(tmp_path)
+
+
+# Reference sizes of the authors' checkpoint (shared/notes/checkpoint-format.md).
+PAPER_COUNTS = {
+    "se_compression": 1.28e6,
+    "cognitive_memory": 423.7e6,
+    "perceptual_memory": 1.66e6,
+    "action_expert": 408.8e6,
+    "projector": 71.4e6,
+}
+
+
+def test_paper_preset_matches_the_original_parameter_counts():
+    counts = summarize("paper")
+    for name, expected in PAPER_COUNTS.items():
+        assert abs(counts[name] - expected) / expected < 0.005, (name, counts[name])
+    assert counts["total"] == sum(v for k, v in counts.items() if k != "total")
+    assert 8.1e9 < counts["total"] < 8.4e9
+
+
+def test_summary_cli_json():
+    command = [sys.executable, "-m", "lerobot_policy_memoryvla.summary", "--preset", "paper", "--json"]
+    out = subprocess.run(command, capture_output=True, text=True, check=True)
+    counts = json.loads(out.stdout)["parameters"]
+    assert set(counts) == {"total", *PAPER_COUNTS, "dino", "siglip", "llm"}
+    assert abs(counts["action_expert"] - 408.8e6) / 408.8e6 < 0.005
+
+
+def test_no_memory_summary_has_no_memory_parameters():
+    counts = summarize("tiny", memory_type="none")
+    assert counts["cognitive_memory"] == counts["perceptual_memory"] == 0

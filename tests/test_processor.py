@@ -1,0 +1,155 @@
+"""Pre/post-processors: Prismatic prompt tokenisation, resizing, quantile normalisation, gripper handling."""
+
+import numpy as np
+import pytest
+import torch
+from lerobot.processor import PolicyProcessorPipeline, ProcessorStepRegistry
+from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
+from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from tokenizers import Tokenizer, models, pre_tokenizers
+from transformers import PreTrainedTokenizerFast
+
+from helpers import IMAGE_KEY, action_stats, make_config, processors
+from lerobot_policy_memoryvla.processor_memoryvla import (
+    PROMPT_TEMPLATE,
+    MemoryVLABinarizeGripperStep,
+    MemoryVLAPromptTokenizerStep,
+    MemoryVLAResizeImageStep,
+    build_byte_level_tokenizer,
+)
+
+
+def decode(tokenizer, ids):
+    return tokenizer.decode(ids, skip_special_tokens=False)
+
+
+def test_prompt_is_bos_prismatic_prompt_eos_then_right_padding():
+    tokenizer = build_byte_level_tokenizer()
+    step = MemoryVLAPromptTokenizerStep(tokenizer=tokenizer, max_length=96)
+    out = step._tokenize_text(["Put The Bowl on the plate", "go"])
+    ids, mask = out["input_ids"], out["attention_mask"]
+    assert ids.shape == mask.shape == (2, 96)
+    for row, task in enumerate(["put the bowl on the plate", "go"]):
+        n = int(mask[row].sum())
+        assert mask[row, :n].all() and not mask[row, n:].any()  # right padding
+        assert ids[row, 0] == tokenizer.bos_token_id and ids[row, n - 1] == tokenizer.eos_token_id
+        assert (ids[row, n:] == tokenizer.pad_token_id).all()
+        assert decode(tokenizer, ids[row, 1 : n - 1].tolist()) == PROMPT_TEMPLATE.format(task)
+    assert PROMPT_TEMPLATE.format("x") == "In: What action should the robot take to x?\nOut: "
+
+
+def test_long_prompts_are_cut_but_keep_eos():
+    tokenizer = build_byte_level_tokenizer()
+    step = MemoryVLAPromptTokenizerStep(tokenizer=tokenizer, max_length=16)
+    out = step._tokenize_text(["a very long instruction that cannot fit"])
+    assert out["attention_mask"].all()
+    assert out["input_ids"][0, -1] == tokenizer.eos_token_id
+
+
+def test_tokenizer_without_bos_or_pad_uses_eos():
+    alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
+    backend = Tokenizer(models.BPE(vocab={ch: i for i, ch in enumerate(alphabet)}, merges=[]))
+    backend.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
+    tokenizer = PreTrainedTokenizerFast(tokenizer_object=backend, eos_token="<|end|>")
+    step = MemoryVLAPromptTokenizerStep(tokenizer=tokenizer, max_length=80)
+    out = step._tokenize_text(["go"])
+    eos = tokenizer.eos_token_id
+    n = int(out["attention_mask"][0].sum())
+    assert out["input_ids"][0, 0] == eos and out["input_ids"][0, n - 1] == eos
+    assert (out["input_ids"][0, n:] == eos).all()
+
+
+def test_tokenizer_from_a_local_directory_offline(tmp_path):
+    build_byte_level_tokenizer().save_pretrained(tmp_path / "tok")
+    from_dir = MemoryVLAPromptTokenizerStep(tokenizer_name=str(tmp_path / "tok"), max_length=64)
+    in_code = MemoryVLAPromptTokenizerStep(tokenizer=build_byte_level_tokenizer(), max_length=64)
+    a, b = from_dir._tokenize_text(["open the drawer"]), in_code._tokenize_text(["open the drawer"])
+    assert torch.equal(a["input_ids"], b["input_ids"])
+
+
+def test_pipeline_reloads_from_json_without_the_tokenizer_source(tmp_path):
+    build_byte_level_tokenizer().save_pretrained(tmp_path / "tok")
+    config = make_config(tokenizer_name_or_path=str(tmp_path / "tok"))
+    pre, post = processors(config)
+    pre.save_pretrained(tmp_path / "ckpt")
+    post.save_pretrained(tmp_path / "ckpt")
+    (tmp_path / "tok" / "tokenizer.json").unlink()  # the source is gone; the checkpoint is self-contained
+    reloaded = PolicyProcessorPipeline.from_pretrained(
+        tmp_path / "ckpt", config_filename="policy_preprocessor.json"
+    )
+    obs = {IMAGE_KEY: torch.rand(1, 3, 96, 96), "task": ["stack the cups"]}
+    a, b = pre(dict(obs)), reloaded(dict(obs))
+    assert torch.equal(a[OBS_LANGUAGE_TOKENS], b[OBS_LANGUAGE_TOKENS])
+    assert torch.equal(a[OBS_LANGUAGE_ATTENTION_MASK], b[OBS_LANGUAGE_ATTENTION_MASK])
+    torch.testing.assert_close(a[IMAGE_KEY], b[IMAGE_KEY])
+
+
+def test_untrained_step_without_tokenizer_fails_clearly():
+    with pytest.raises(RuntimeError, match="no tokenizer"):
+        MemoryVLAPromptTokenizerStep(max_length=16)._tokenize_text(["x"])
+
+
+def test_resize_handles_inference_and_window_batches():
+    step = MemoryVLAResizeImageStep(image_key=IMAGE_KEY, size=32)
+    for shape in [(2, 3, 96, 96), (2, 4, 3, 96, 96)]:
+        out = step.observation({IMAGE_KEY: torch.rand(*shape)})[IMAGE_KEY]
+        assert out.shape == (*shape[:-2], 32, 32) and out.min() >= 0 and out.max() <= 1
+    with pytest.raises(KeyError, match="observation.images.top"):
+        MemoryVLAResizeImageStep(image_key="observation.images.top", size=32).observation({IMAGE_KEY: None})
+
+
+def test_preprocessor_output_for_inference():
+    config = make_config()
+    pre, _ = processors(config)
+    batch = pre({IMAGE_KEY: torch.rand(3, 96, 96), "task": "pick the cup"})  # unbatched, as from a robot
+    assert batch[IMAGE_KEY].shape == (1, 3, 64, 64)
+    assert batch[OBS_LANGUAGE_TOKENS].shape == (1, config.tokenizer_max_length)
+
+
+def stats_with(q01, q99, low, high):
+    stats = action_stats(len(q01))
+    stats["action"].update(q01=np.array(q01), q99=np.array(q99), min=np.array(low), max=np.array(high))
+    return stats
+
+
+def test_actions_are_quantile_normalised_and_clipped():
+    config = make_config(action_dim=3)
+    stats = stats_with([0.0, -2.0, 0.0], [1.0, 2.0, 10.0], [0.0, -3.0, 0.0], [1.0, 3.0, 10.0])
+    pre, post = processors(config, stats)
+    out = pre(
+        {IMAGE_KEY: torch.rand(1, 3, 64, 64), "task": ["x"], "action": torch.tensor([[0.5, 3.0, 10.0]])}
+    )
+    torch.testing.assert_close(out["action"], torch.tensor([[0.0, 1.0, 1.0]]))  # 3.0 clipped at q99
+    back = post(torch.tensor([[0.0, 2.0, -1.0]]))  # model outputs are clipped before unnormalising
+    torch.testing.assert_close(back, torch.tensor([[0.5, 2.0, 0.0]]))
+
+
+def test_gripper_is_left_unnormalised_and_binarised_on_output():
+    config = make_config(action_dim=3, gripper_index=2)
+    stats = stats_with([0.0, -2.0, 0.0], [1.0, 2.0, 0.9], [0.0, -3.0, 0.0], [1.0, 3.0, 1.0])
+    pre, post = processors(config, stats)
+    out = pre({IMAGE_KEY: torch.rand(1, 3, 64, 64), "task": ["x"], "action": torch.tensor([[1.0, 0.0, 0.7]])})
+    torch.testing.assert_close(out["action"], torch.tensor([[1.0, 0.0, 0.7]]))  # gripper untouched
+    back = post(torch.tensor([[0.0, 0.0, 0.6], [0.0, 0.0, 0.4]]))
+    assert back[:, 2].tolist() == [1.0, 0.0]  # snapped at the midpoint of the gripper range [0, 1]
+    normalised = make_config(action_dim=3, gripper_index=2, normalize_gripper=True, binarize_gripper=False)
+    pre, post = processors(normalised, stats)
+    out = pre(
+        {IMAGE_KEY: torch.rand(1, 3, 64, 64), "task": ["x"], "action": torch.tensor([[1.0, 0.0, 0.45]])}
+    )
+    assert out["action"][0, 2].item() == pytest.approx(0.0)
+    assert not any(isinstance(s, MemoryVLABinarizeGripperStep) for s in post.steps)
+
+
+def test_binarize_step_for_signed_grippers():
+    step = MemoryVLABinarizeGripperStep(index=1, low=-1.0, high=1.0)
+    transition = policy_action_to_transition(torch.tensor([[0.3, 0.2], [0.3, -0.2]]))
+    out = transition_to_policy_action(step(transition))
+    assert out[:, 1].tolist() == [1.0, -1.0] and out[:, 0].tolist() == pytest.approx([0.3, 0.3])
+
+
+def test_every_step_is_registered():
+    config = make_config(gripper_index=6)
+    pre, post = processors(config)
+    for step in [*pre.steps, *post.steps]:
+        assert ProcessorStepRegistry.get(getattr(type(step), "_registry_name", None) or "") is type(step)
