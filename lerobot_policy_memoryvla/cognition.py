@@ -96,6 +96,10 @@ class PerceptualCompression(nn.Module):
         self.act = nn.ReLU()
         self.excite = SEModule(hidden, rd_channels=squeeze_dim)
         self.expand = nn.Conv2d(hidden, out_dim, kernel_size=1, bias=False)
+        # Scale-preserving init (PyTorch's default shrinks the variance 3x per layer), so that the
+        # perceptual tokens start at the scale of the visual features rather than 10x below it.
+        nn.init.kaiming_normal_(self.reduce.weight, nonlinearity="relu")
+        nn.init.kaiming_normal_(self.expand.weight, nonlinearity="linear")
 
     def forward(self, tokens: Tensor, grid_size: tuple[int, int]) -> Tensor:
         x = rearrange(tokens, "b (h w) c -> b c h w", h=grid_size[0], w=grid_size[1])  # [B, C, h, w]
@@ -136,15 +140,18 @@ class VisionLanguageCognition(nn.Module):
 
     def forward(self, images: Tensor, tokens: Tensor, attention_mask: Tensor) -> tuple[Tensor, Tensor]:
         """images [B, 3, H, W] in [0, 1]; tokens/attention_mask [B, S] as ``[BOS, prompt, EOS, pad...]``."""
+        mask = attention_mask.bool()
+        eos = mask.shape[1] - 1 - mask.flip(1).int().argmax(dim=1)  # [B] last real token of each prompt
+        width = int(eos.max()) + 1  # columns after every row's EOS cannot influence it (causal LM)
+        tokens, mask = tokens[:, :width], mask[:, :width]  # [B, S']
         raw = self.vision_backbone(images)  # [B, N, C]
         p = self.per_compr(raw, self.vision_backbone.grid_size)  # [B, N_p, d_p]
         visual = self.projector(raw)  # [B, N, d_c]
-        text = self.llm.get_input_embeddings()(tokens)  # [B, S, d_c]
-        inputs = torch.cat([text[:, :1], visual.to(text.dtype), text[:, 1:]], dim=1)  # [B, 1+N+S-1, d_c]
-        mask = attention_mask.bool()
+        text = self.llm.get_input_embeddings()(tokens)  # [B, S', d_c]
+        inputs = torch.cat([text[:, :1], visual.to(text.dtype), text[:, 1:]], dim=1)  # [B, N+S', d_c]
         visible = torch.ones(visual.shape[:2], dtype=torch.bool, device=mask.device)
-        mask = torch.cat([mask[:, :1], visible, mask[:, 1:]], dim=1)  # [B, N+S]
+        mask = torch.cat([mask[:, :1], visible, mask[:, 1:]], dim=1)  # [B, N+S']
         hidden = self.llm(inputs_embeds=inputs, attention_mask=mask.long(), use_cache=False).last_hidden_state
-        eos = mask.shape[1] - 1 - mask.flip(1).int().argmax(dim=1)  # [B] index of the last real token
-        c = hidden[torch.arange(hidden.shape[0], device=hidden.device), eos][:, None]  # [B, 1, d_c]
+        rows = torch.arange(hidden.shape[0], device=hidden.device)
+        c = hidden[rows, eos + visual.shape[1]][:, None]  # [B, 1, d_c], the hidden state at EOS
         return p, c

@@ -53,7 +53,8 @@ _SMOLLM2_360M = {
 }
 
 # A random-init LLaMA small enough for CPU tests; its vocabulary is the built-in byte-level tokenizer's
-# (256 bytes + <s>, </s>, <pad>).
+# (256 bytes + <s>, </s>, <pad>). Init std ~1/sqrt(width): with the default 0.02 the attention outputs
+# are so small at this width that the EOS state hardly depends on the image.
 _TINY_LLAMA = {
     "model_type": "llama",
     "hidden_size": 64,
@@ -67,9 +68,10 @@ _TINY_LLAMA = {
     "rope_theta": 10000.0,
     "hidden_act": "silu",
     "tie_word_embeddings": False,
+    "initializer_range": 0.1,
 }
 
-_TINY_VIT = {"img_size": 64, "patch_size": 8, "embed_dim": 32, "depth": 3, "num_heads": 2}
+_TINY_VIT = {"img_size": 64, "patch_size": 16, "embed_dim": 32, "depth": 3, "num_heads": 2}  # 4x4 patch grid
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Exactly the paper's network: DINOv2 ViT-L/14-reg4 + SigLIP SO400M/14 at 224 px, LLaMA-2-7B,
@@ -229,6 +231,9 @@ class MemoryVLAConfig(PreTrainedConfig):
         ensemble_horizon / ensemble_alpha: see above (the authors use 7 on WidowX, 2 on the Google robot).
 
     Actions
+        global_action_quantiles: normalise actions with the 1st/99th percentiles of all frames of the
+            training dataset, recomputed from its data files (LeRobot's stats.json averages per-episode
+            percentiles, which is narrower when episodes move differently); False uses stats.json.
         gripper_index: index of the gripper in the action vector (6 for 7-DoF arms), or None. When set the
             gripper is left unnormalised (unless `normalize_gripper`) and, with `binarize_gripper`,
             snapped on output to the nearer end of its dataset range.
@@ -299,6 +304,7 @@ class MemoryVLAConfig(PreTrainedConfig):
     ensemble_alpha: float = 0.1
 
     # Actions.
+    global_action_quantiles: bool = True
     gripper_index: int | None = None
     normalize_gripper: bool = False
     binarize_gripper: bool = True

@@ -12,10 +12,13 @@ the tokenizer's source (hub or local directory) again.
 from __future__ import annotations
 
 import copy
+import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow.parquet as pq
 import torch
 import torchvision.transforms.v2.functional as TF
 from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
@@ -229,30 +232,68 @@ def _gripper_range(stats: dict | None, index: int) -> tuple[float, float]:
     return float(np.asarray(stats[ACTION]["min"])[index]), float(np.asarray(stats[ACTION]["max"])[index])
 
 
+def global_action_quantiles(dataset_root: str | Path) -> dict[str, np.ndarray] | None:
+    """q01 and q99 of every action dimension over all frames of a local LeRobotDataset (v3 parquet files).
+
+    LeRobot's ``meta/stats.json`` aggregates per-episode quantiles by a weighted mean, which narrows
+    q01/q99 whenever episodes cover different parts of the action range (going left in some, right in
+    others); MemoryVLA normalises with the percentiles of the whole dataset. None when the dataset has
+    no local data files.
+    """
+    files = sorted(Path(dataset_root).glob("data/*/*.parquet"))
+    if not files:
+        return None
+    actions = np.concatenate(
+        [
+            np.stack(pq.read_table(f, columns=[ACTION]).column(ACTION).to_numpy(zero_copy_only=False))
+            for f in files
+        ]
+    )  # [frames, A]
+    return {"q01": np.quantile(actions, 0.01, axis=0), "q99": np.quantile(actions, 0.99, axis=0)}
+
+
+def _with_action_stats(stats: dict, **updates: np.ndarray) -> dict:
+    stats = copy.deepcopy(stats)
+    for name, value in updates.items():
+        stats[ACTION][name] = value
+    return stats
+
+
 def _without_gripper_normalisation(stats: dict, index: int) -> dict:
     """Stats under which the quantile normalisation is the identity on the gripper dimension."""
-    stats = copy.deepcopy(stats)
-    action = stats[ACTION]
-    for name, value in (("q01", -1.0), ("q99", 1.0)):
-        array = np.array(
-            action[name].cpu() if isinstance(action[name], Tensor) else action[name], dtype=np.float64
-        )
-        array[index] = value
-        action[name] = array
-    return stats
+    q01, q99 = (np.array(np.asarray(stats[ACTION][k], dtype=np.float64)) for k in ("q01", "q99"))
+    q01[index], q99[index] = -1.0, 1.0
+    return _with_action_stats(stats, q01=q01, q99=q99)
 
 
 def make_memoryvla_pre_post_processors(
     config: MemoryVLAConfig,
     dataset_stats: dict[str, dict[str, Any]] | None = None,
+    dataset_meta=None,
 ) -> tuple[
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
+    """The pipelines of a fresh policy. ``dataset_meta`` (or the metadata that ``make_policy`` attached
+    to the config) lets the action normalisation use the dataset's global percentiles."""
     norm_stats = dataset_stats
+    dataset_meta = dataset_meta or getattr(config, "_runtime_dataset_meta", None)
+    if (
+        config.global_action_quantiles
+        and dataset_stats
+        and ACTION in dataset_stats
+        and dataset_meta is not None
+    ):
+        quantiles = global_action_quantiles(dataset_meta.root)
+        if quantiles is None:
+            logging.warning(
+                "No data files under %s: using the action quantiles of stats.json.", dataset_meta.root
+            )
+        else:
+            norm_stats = _with_action_stats(dataset_stats, **quantiles)
     gripper = config.gripper_index
-    if gripper is not None and not config.normalize_gripper and dataset_stats and ACTION in dataset_stats:
-        norm_stats = _without_gripper_normalisation(dataset_stats, gripper)
+    if gripper is not None and not config.normalize_gripper and norm_stats and ACTION in norm_stats:
+        norm_stats = _without_gripper_normalisation(norm_stats, gripper)
     steps = make_default_policy_processor_steps(config, norm_stats)
     if config.tokenizer_name_or_path is None:
         tokenizer = MemoryVLAPromptTokenizerStep(

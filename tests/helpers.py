@@ -108,8 +108,10 @@ def write_dataset(
     length: int = 12,
     seed: int = 0,
     use_videos: bool = True,
+    action_fn=None,
 ):
-    """A LeRobotDataset with the camera/state/action layout of `schema` and random content."""
+    """A LeRobotDataset with the camera/state/action layout of `schema` and random content
+    (`action_fn(episode, rng)` gives the actions instead when set)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     spec = SCHEMAS[schema]
@@ -131,7 +133,9 @@ def write_dataset(
     for episode in range(episodes):
         for _ in range(length):
             action = rng.uniform(-1, 1, spec["action"]).astype(np.float32)
-            if spec["action"] == 7:
+            if action_fn is not None:
+                action = np.asarray(action_fn(episode, rng), dtype=np.float32)
+            elif spec["action"] == 7:
                 action[6] = float(rng.random() > 0.5)  # a binary gripper
             dataset.add_frame(
                 {

@@ -56,7 +56,7 @@ def test_featurizer_returns_second_to_last_block_without_norm_or_prefix_tokens()
     options = dict(norm=False, intermediates_only=True, output_fmt="NLC")
     (expected,) = full.forward_intermediates(x, indices=[len(full.blocks) - 2], **options)
     (got,) = pruned.eval().forward_intermediates(x, indices=[len(pruned.blocks) - 1], **options)
-    assert got.shape == (2, 64, 32)  # 8x8 patches, registers and cls dropped
+    assert got.shape == (2, 16, 32)  # 4x4 patches, registers and cls dropped
     torch.testing.assert_close(got, expected)
 
 
@@ -75,14 +75,14 @@ def test_backbones_use_their_own_normalisation_and_concatenate_channels():
     assert backbone.siglip_mean.flatten().tolist() == pytest.approx([0.5, 0.5, 0.5])
     assert backbone.siglip_std.flatten().tolist() == pytest.approx([0.5, 0.5, 0.5])
     tokens = backbone(torch.rand(2, 3, 64, 64))
-    assert tokens.shape == (2, 64, 64)  # 32 DINO + 32 SigLIP channels
+    assert tokens.shape == (2, 16, 64)  # 32 DINO + 32 SigLIP channels
     # A larger input is resized to the backbones' resolution.
-    assert backbone(torch.rand(2, 3, 96, 96)).shape == (2, 64, 64)
+    assert backbone(torch.rand(2, 3, 96, 96)).shape == (2, 16, 64)
 
 
 def test_mismatched_patch_grids_are_rejected():
     dino = build_featurizer(TINY["dino_backbone"], TINY["dino_kwargs"], None)
-    siglip = build_featurizer(TINY["siglip_backbone"], {**TINY["siglip_kwargs"], "patch_size": 16}, None)
+    siglip = build_featurizer(TINY["siglip_backbone"], {**TINY["siglip_kwargs"], "patch_size": 8}, None)
     with pytest.raises(ValueError, match="same patch grid"):
         DinoSigLIPBackbone(dino, siglip)
 
@@ -99,7 +99,7 @@ def test_cognition_output_shapes():
     cognition = tiny_cognition()
     tokens, mask = tokenize(["pick the cup", "open the drawer"])
     p, c = cognition(torch.rand(2, 3, 64, 64), tokens, mask)
-    assert p.shape == (2, 64, 32) and c.shape == (2, 1, 64)
+    assert p.shape == (2, 16, 32) and c.shape == (2, 1, 64)
 
 
 def test_cognitive_token_is_taken_at_eos_under_right_padding():

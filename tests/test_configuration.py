@@ -135,3 +135,19 @@ def test_summary_cli_json():
 def test_no_memory_summary_has_no_memory_parameters():
     counts = summarize("tiny", memory_type="none")
     assert counts["cognitive_memory"] == counts["perceptual_memory"] == 0
+
+
+@pytest.mark.parametrize("name", ["libero", "bridge", "memory_suite_tiny"])
+def test_shipped_train_configs_parse(name):
+    from pathlib import Path
+
+    from lerobot.configs.train import TrainPipelineConfig
+
+    path = Path(__file__).parents[1] / "configs" / f"{name}.json"
+    config = TrainPipelineConfig.from_pretrained(path, cli_args=["--policy.device=cpu"])
+    assert isinstance(config.policy, MemoryVLAConfig)
+    assert config.policy.push_to_hub is False
+    if name == "bridge":
+        assert config.policy.action_ensemble and config.policy.memory_stride == 1
+    if name == "libero":
+        assert config.policy.preset == "paper" and config.policy.gripper_index == 6

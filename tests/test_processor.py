@@ -9,13 +9,14 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from tokenizers import Tokenizer, models, pre_tokenizers
 from transformers import PreTrainedTokenizerFast
 
-from helpers import IMAGE_KEY, action_stats, make_config, processors
+from helpers import IMAGE_KEY, action_stats, make_config, processors, write_dataset
 from lerobot_policy_memoryvla.processor_memoryvla import (
     PROMPT_TEMPLATE,
     MemoryVLABinarizeGripperStep,
     MemoryVLAPromptTokenizerStep,
     MemoryVLAResizeImageStep,
     build_byte_level_tokenizer,
+    make_memoryvla_pre_post_processors,
 )
 
 
@@ -153,3 +154,22 @@ def test_every_step_is_registered():
     pre, post = processors(config)
     for step in [*pre.steps, *post.steps]:
         assert ProcessorStepRegistry.get(getattr(type(step), "_registry_name", None) or "") is type(step)
+
+
+def test_action_quantiles_are_those_of_the_whole_dataset(tmp_path):
+    """Episodes moving left and right: LeRobot's averaged per-episode q01/q99 would clip most actions."""
+
+    def action(episode, rng):  # episode 0 moves in [-1, -0.8], episode 1 in [0.8, 1]
+        return [(-1 if episode == 0 else 1) * rng.uniform(0.8, 1.0), rng.uniform(-1, 1)]
+
+    dataset = write_dataset(tmp_path / "data", "pusht", episodes=2, length=40, action_fn=action)
+    meta = dataset.meta
+    assert meta.stats["action"]["q01"][0] > -0.5  # the averaged percentile, far inside the data
+    config = make_config(action_dim=2, image_size=96)
+    pre, _ = make_memoryvla_pre_post_processors(config, meta.stats, meta)
+    out = pre({IMAGE_KEY: torch.rand(1, 3, 96, 96), "task": ["x"], "action": torch.tensor([[-0.95, 0.0]])})
+    assert -1.0 < out["action"][0, 0].item() < -0.8  # inside the global range, not clipped
+    legacy = make_config(action_dim=2, image_size=96, global_action_quantiles=False)
+    pre, _ = make_memoryvla_pre_post_processors(legacy, meta.stats, meta)
+    out = pre({IMAGE_KEY: torch.rand(1, 3, 96, 96), "task": ["x"], "action": torch.tensor([[-0.95, 0.0]])})
+    assert out["action"][0, 0].item() == -1.0  # clipped under stats.json's percentiles

@@ -1,0 +1,42 @@
+# Quick start:  make demo  (the memory-vs-no-memory demo on the CPU)   |   make test  (the test suite)
+# Both create .venv/ with Python 3.12 and the packages from PyPI on first use.
+
+SHELL := /bin/bash
+VENV := .venv
+STAMP := $(VENV)/.installed
+export HF_HUB_OFFLINE := 1
+export HF_DATASETS_OFFLINE := 1
+export TOKENIZERS_PARALLELISM := false
+export SVT_LOG := 1
+
+.PHONY: setup demo test lint summary clean
+
+setup: $(STAMP)
+
+# Python 3.12: `python3.12` on PATH, else a pyenv-installed 3.12 (lerobot 0.6.1 needs >= 3.12).
+$(STAMP): pyproject.toml
+	@py=""; for c in python3.12 $$(ls -d $$HOME/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null) /usr/bin/python3.12; do \
+	  if "$$c" -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1; then py=$$c; break; fi; \
+	done; \
+	if [ -z "$$py" ]; then echo "Python 3.12 not found: install it (e.g. 'pyenv install 3.12') and retry." >&2; exit 1; fi; \
+	echo "Creating $(VENV) with $$py"; \
+	"$$py" -m venv $(VENV) && \
+	$(VENV)/bin/pip install --quiet --upgrade pip && \
+	$(VENV)/bin/pip install --quiet -e '.[dev]'
+	@touch $@
+
+demo: $(STAMP)
+	$(VENV)/bin/python examples/memory_demo.py
+
+test: $(STAMP)
+	$(VENV)/bin/python -m pytest tests
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check lerobot_policy_memoryvla tests examples benchmarks
+	$(VENV)/bin/ruff format --check lerobot_policy_memoryvla tests examples benchmarks
+
+summary: $(STAMP)
+	$(VENV)/bin/python -m lerobot_policy_memoryvla.summary --preset paper
+
+clean:
+	rm -rf outputs .pytest_cache

@@ -1,0 +1,24 @@
+"""A CPU memory-task suite: Gymnasium envs (registered on import as ``MemorySuite/<task>-v0``), a LeRobot
+``EnvConfig`` (``--env.type=memory_suite --env.task=ShellGame``) and an expert-demonstration recorder
+(``python -m lerobot_policy_memoryvla.memory_suite record ...``)."""
+
+import gymnasium as gym
+
+from .env_config import MemorySuiteEnv, make_memory_env
+from .tasks import TASKS, MemoryTask, PushButtons, RememberColor, ShellGame
+
+for _name, (_cls, _kwargs) in TASKS.items():
+    if f"MemorySuite/{_name}-v0" not in gym.registry:
+        gym.register(
+            id=f"MemorySuite/{_name}-v0", entry_point=_cls, kwargs=_kwargs, max_episode_steps=_cls.max_steps
+        )
+
+__all__ = [
+    "TASKS",
+    "MemorySuiteEnv",
+    "MemoryTask",
+    "PushButtons",
+    "RememberColor",
+    "ShellGame",
+    "make_memory_env",
+]

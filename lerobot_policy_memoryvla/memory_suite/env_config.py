@@ -1,0 +1,81 @@
+"""LeRobot environment config of the memory suite, for lerobot-eval and lerobot-train's eval."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+
+import gymnasium as gym
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.envs.utils import freeze_after_episode_end
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+
+from .tasks import TASKS
+
+
+def make_memory_env(task: str, **kwargs) -> gym.Env:
+    """One env of the suite (with its time limit); ``kwargs`` go to the task (image_size, delay_steps...)."""
+    if task not in TASKS:
+        raise ValueError(f"Unknown memory-suite task {task!r}; choose from {sorted(TASKS)}.")
+    return gym.make(f"MemorySuite/{task}-v0", disable_env_checker=True, **kwargs)
+
+
+@EnvConfig.register_subclass("memory_suite")
+@dataclass
+class MemorySuiteEnv(EnvConfig):
+    """``--env.type=memory_suite``.
+
+    task: one of ShellGame, PushButtons, RememberColor-3/5/9, or several separated by commas.
+    episode_length: step limit (None: the task's own, 40 or 100).
+    image_size: side of the rendered RGB frame.
+    cue_steps / delay_steps: how long the cue is shown and how long the agent must wait after it.
+    """
+
+    task: str | None = "ShellGame"
+    fps: int = 10
+    episode_length: int | None = None
+    image_size: int = 96
+    cue_steps: int = 4
+    delay_steps: int = 4
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {ACTION: ACTION, "pixels": OBS_IMAGE, "agent_pos": OBS_STATE}
+    )
+
+    def __post_init__(self):
+        for name in self.task_names:
+            if name not in TASKS:
+                raise ValueError(f"Unknown memory-suite task {name!r}; choose from {sorted(TASKS)}.")
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,)),
+            "pixels": PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
+        }
+
+    @property
+    def task_names(self) -> list[str]:
+        return [name.strip() for name in (self.task or "").split(",") if name.strip()]
+
+    @property
+    def gym_kwargs(self) -> dict:
+        kwargs = {"image_size": self.image_size, "cue_steps": self.cue_steps, "delay_steps": self.delay_steps}
+        if self.episode_length is not None:
+            kwargs["max_episode_steps"] = self.episode_length
+        return kwargs
+
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """{task: {0: VectorEnv of n_envs}}; finished sub-envs are frozen as lerobot-eval expects."""
+        envs = {}
+        for name in self.task_names:
+            fns = [freeze_after_episode_end(partial(make_memory_env, name, **self.gym_kwargs))] * n_envs
+            if use_async_envs and n_envs > 1:
+                vec = gym.vector.AsyncVectorEnv(
+                    fns, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP
+                )
+            else:
+                vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+            envs[name] = {0: vec}
+        return envs

@@ -1,0 +1,145 @@
+"""Record -> lerobot-train -> lerobot-eval on the memory suite, through the LeRobot CLIs.
+
+Used by the demo (``examples/memory_demo.py``) and the ablation benchmark (``benchmarks/ablations.py``):
+each run trains the tiny preset on recorded expert demonstrations and evaluates the checkpoint in the
+gymnasium env, exactly as a user would from the shell.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+OFFLINE_ENV = {
+    "HF_HUB_OFFLINE": "1",
+    "HF_DATASETS_OFFLINE": "1",
+    "SVT_LOG": "1",
+    "TOKENIZERS_PARALLELISM": "false",
+}
+
+
+class Clock:
+    """Prints progress lines stamped with the seconds since the start of the job."""
+
+    def __init__(self):
+        self.start = time.time()
+
+    def elapsed(self) -> float:
+        return time.time() - self.start
+
+    def log(self, message: str) -> None:
+        print(f"[{self.elapsed():6.0f} s] {message}", flush=True)
+
+
+@dataclass
+class TrainSettings:
+    """lerobot-train settings of the tiny preset on a memory-suite dataset (CPU)."""
+
+    steps: int = 2000
+    batch_size: int = 16
+    lr: float = 1e-3
+    memory_window: int = 3
+    n_action_steps: int = 4
+    chunk_size: int = 8
+    num_workers: int = 2
+    seed: int = 1000
+    # The paper's photometric/crop augmentation targets camera images; on the clean synthetic renders it
+    # only slows learning down (100% vs ~84% ShellGame success at 2000 steps in our runs).
+    policy_overrides: dict[str, str] = field(default_factory=lambda: {"augment_images": "false"})
+
+    def arguments(self) -> list[str]:
+        policy = {
+            "type": "memoryvla",
+            "preset": "tiny",
+            "device": "cpu",
+            "memory_window": self.memory_window,
+            "n_action_steps": self.n_action_steps,
+            "chunk_size": self.chunk_size,
+            "optimizer_lr": self.lr,
+            **self.policy_overrides,
+        }
+        return [f"--policy.{k}={v}" for k, v in policy.items()] + [
+            f"--steps={self.steps}",
+            f"--batch_size={self.batch_size}",
+            f"--num_workers={self.num_workers}",
+            f"--seed={self.seed}",
+            f"--log_freq={max(1, self.steps // 10)}",
+            f"--save_freq={self.steps}",
+            "--wandb.enable=false",
+        ]
+
+
+def run_cli(command: list[str], log_file: Path, clock: Clock, show: str) -> None:
+    """Run a LeRobot CLI, keep its whole output in ``log_file`` and echo the lines matching ``show``."""
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, **OFFLINE_ENV}
+    with open(log_file, "w") as out:
+        process = subprocess.Popen(
+            command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+        )
+        shown = None
+        for line in process.stdout:
+            out.write(line)
+            match = re.search(show, line)
+            if match and match.group(0) != shown:  # lerobot-eval repeats its summary per group
+                shown = match.group(0)
+                clock.log("    " + shown)
+        if process.wait() != 0:
+            raise RuntimeError(f"{Path(command[0]).name} failed (exit {process.returncode}); see {log_file}")
+
+
+def train(dataset: Path, output: Path, settings: TrainSettings, clock: Clock) -> Path:
+    """lerobot-train on a local dataset; returns the final checkpoint directory."""
+    command = [
+        str(BIN / "lerobot-train"),
+        *settings.arguments(),
+        f"--dataset.repo_id=local/{dataset.name}",
+        f"--dataset.root={dataset}",
+        f"--output_dir={output}",
+    ]
+    run_cli(command, output.parent / f"{output.name}.log", clock, r"step:\S+ .*?loss:\S+")
+    return output / "checkpoints" / "last" / "pretrained_model"
+
+
+def evaluate(
+    checkpoint: Path,
+    task: str,
+    output: Path,
+    clock: Clock,
+    episodes: int = 100,
+    batch_size: int = 10,
+    image_size: int = 64,
+    seed: int = 100_000,
+    env_overrides: dict[str, str] | None = None,
+) -> dict:
+    """lerobot-eval in the memory-suite env; returns eval_info.json's ``overall`` block.
+
+    The evaluation seeds start far from the recorder's, so no evaluated episode was demonstrated.
+    """
+    command = [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        "--env.type=memory_suite",
+        f"--env.task={task}",
+        f"--env.image_size={image_size}",
+        *[f"--env.{k}={v}" for k, v in (env_overrides or {}).items()],
+        f"--eval.n_episodes={episodes}",
+        f"--eval.batch_size={batch_size}",
+        "--eval.use_async_envs=false",
+        f"--seed={seed}",
+        f"--output_dir={output}",
+    ]
+    run_cli(command, output.parent / f"{output.name}.log", clock, r"'pc_success': [\d.]+")
+    return json.loads((output / "eval_info.json").read_text())["overall"]
+
+
+def slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")

@@ -1,0 +1,123 @@
+"""Record expert demonstrations of a memory-suite task as a LeRobotDataset that lerobot-train reads.
+
+python -m lerobot_policy_memoryvla.memory_suite record --task ShellGame --episodes 200 --root DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import av
+import datasets
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+from tqdm import tqdm
+
+from .env_config import make_memory_env
+from .tasks import TASKS
+
+ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper_left", "gripper_right"]
+
+
+def dataset_features(image_size: int, use_videos: bool = True) -> dict:
+    """The dataset schema; the keys are those lerobot-eval produces from the env's observations."""
+    return {
+        OBS_IMAGE: {
+            "dtype": "video" if use_videos else "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channels"],
+        },
+        OBS_STATE: {"dtype": "float32", "shape": (8,), "names": STATE_NAMES},
+        ACTION: {"dtype": "float32", "shape": (7,), "names": ACTION_NAMES},
+    }
+
+
+def record(
+    task: str,
+    episodes: int,
+    root: str | Path,
+    repo_id: str | None = None,
+    seed: int = 0,
+    image_size: int = 96,
+    cue_steps: int = 4,
+    delay_steps: int = 4,
+    use_videos: bool = True,
+    progress: bool = True,
+) -> LeRobotDataset:
+    """Record ``episodes`` successful expert episodes (seeds ``seed``, ``seed + 1``, ...; failed expert
+    episodes are skipped, so the result is deterministic for a seed)."""
+    # Quiet encoders: SVT-AV1 and FFmpeg would print a banner for every episode.
+    os.environ.setdefault("SVT_LOG", "1")
+    av.logging.set_level(av.logging.ERROR)
+    datasets.disable_progress_bars()
+    env = make_memory_env(task, image_size=image_size, cue_steps=cue_steps, delay_steps=delay_steps)
+    dataset = LeRobotDataset.create(
+        repo_id or f"local/memory_suite_{task.lower().replace('-', '_')}",
+        fps=env.metadata["render_fps"],
+        features=dataset_features(image_size, use_videos),
+        root=root,
+        robot_type="memory_suite",
+        use_videos=use_videos,
+    )
+    expert = env.unwrapped
+    bar = tqdm(total=episodes, desc=f"Recording {task}", unit="episode", disable=not progress)
+    episode_seed = seed
+    while dataset.meta.total_episodes < episodes:
+        observation, _ = env.reset(seed=episode_seed)
+        episode_seed += 1
+        frames, done, info = [], False, {}
+        while not done:
+            action = expert.expert_action()
+            frames.append(
+                {
+                    OBS_IMAGE: observation["pixels"],
+                    OBS_STATE: observation["agent_pos"],
+                    ACTION: action,
+                    "task": expert.task_description(),
+                }
+            )
+            observation, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+        if not info.get("is_success"):
+            continue
+        for frame in frames:
+            dataset.add_frame(frame)
+        dataset.save_episode()
+        bar.update(1)
+    bar.close()
+    dataset.finalize()
+    env.close()
+    return dataset
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m lerobot_policy_memoryvla.memory_suite")
+    commands = parser.add_subparsers(dest="command", required=True)
+    rec = commands.add_parser("record", help="record expert demonstrations as a LeRobotDataset")
+    rec.add_argument("--task", required=True, choices=sorted(TASKS))
+    rec.add_argument("--episodes", type=int, default=200)
+    rec.add_argument("--root", required=True, help="dataset directory (must not exist)")
+    rec.add_argument("--repo-id", default=None, help="dataset name (default local/memory_suite_<task>)")
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--image-size", type=int, default=96)
+    rec.add_argument("--cue-steps", type=int, default=4)
+    rec.add_argument("--delay-steps", type=int, default=4)
+    rec.add_argument("--no-videos", action="store_true", help="store PNG frames instead of videos")
+    args = parser.parse_args(argv)
+    dataset = record(
+        args.task,
+        args.episodes,
+        args.root,
+        repo_id=args.repo_id,
+        seed=args.seed,
+        image_size=args.image_size,
+        cue_steps=args.cue_steps,
+        delay_steps=args.delay_steps,
+        use_videos=not args.no_videos,
+    )
+    print(
+        f"Recorded {dataset.meta.total_episodes} episodes ({dataset.meta.total_frames} frames) to {args.root}"
+    )

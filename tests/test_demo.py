@@ -1,0 +1,79 @@
+"""The memory suite through lerobot-train / lerobot-eval, and the demo script end to end (tiny budgets)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_policy_memoryvla.memory_suite.experiment import Clock, TrainSettings, evaluate, train
+from lerobot_policy_memoryvla.memory_suite.record import record
+
+ROOT = Path(__file__).parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    root = tmp_path_factory.mktemp("suite")
+    record("ShellGame", 4, root / "data", repo_id="local/data", image_size=64, progress=False)
+    settings = TrainSettings(steps=2, batch_size=2, num_workers=0)
+    return train(root / "data", root / "train", settings, Clock())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("use_async", [False, True])
+def test_lerobot_eval_on_the_suite_with_vectorised_envs(tiny_checkpoint, tmp_path, use_async):
+    output = tmp_path / "eval"
+    command = [
+        str(Path(sys.executable).parent / "lerobot-eval"),
+        f"--policy.path={tiny_checkpoint}",
+        "--policy.device=cpu",
+        "--env.type=memory_suite",
+        "--env.task=ShellGame",
+        "--env.image_size=64",
+        "--eval.n_episodes=2",
+        "--eval.batch_size=2",
+        f"--eval.use_async_envs={str(use_async).lower()}",
+        f"--output_dir={output}",
+    ]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-4000:]
+    info = json.loads((output / "eval_info.json").read_text())
+    successes = info["per_task"][0]["metrics"]["successes"]
+    assert len(successes) == 2 and all(isinstance(s, bool) for s in successes)
+    assert info["overall"]["n_episodes"] == 2
+
+
+@pytest.mark.slow
+def test_evaluate_helper_reads_the_overall_metrics(tiny_checkpoint, tmp_path):
+    overall = evaluate(
+        tiny_checkpoint, "RememberColor-3", tmp_path / "eval", Clock(), episodes=2, batch_size=2
+    )
+    assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
+
+
+@pytest.mark.slow
+def test_demo_script_end_to_end(tmp_path):
+    output = tmp_path / "demo"
+    command = [
+        sys.executable,
+        str(ROOT / "examples" / "memory_demo.py"),
+        "--output",
+        str(output),
+        "--episodes",
+        "3",
+        "--steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--eval-episodes",
+        "2",
+    ]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    rows = json.loads((output / "results.json").read_text())
+    assert rows[0]["task"] == "ShellGame" and rows[0]["episodes"] == 2
+    assert {"memory", "no memory", "chance"} <= set(rows[0])
+    assert (output / "results.png").stat().st_size > 0
+    assert "success with memory" in result.stdout and "results.png" in result.stdout
