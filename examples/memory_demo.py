@@ -6,13 +6,14 @@
 3. ``lerobot-eval`` both checkpoints in the gymnasium env (``--env.type=memory_suite``);
 4. print a table (task, episodes, success with / without memory, chance) and save a bar plot.
 
-    python examples/memory_demo.py [--task ShellGame] [--steps 1500] [--output outputs/demo]
+    python examples/memory_demo.py [--task ShellGame] [--steps 1500] [--output DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 from lerobot_policy_memoryvla.memory_suite import TASKS, make_memory_env
@@ -75,7 +76,9 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--task", action="append", choices=sorted(TASKS), help="task(s); default ShellGame")
-    parser.add_argument("--output", type=Path, default=Path("outputs/demo"))
+    parser.add_argument(
+        "--output", type=Path, help="output folder (must not exist); default outputs/demo/<date>_<time>"
+    )
     parser.add_argument("--episodes", type=int, default=200, help="recorded demonstrations per task")
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--steps", type=int, default=defaults.steps)
@@ -83,6 +86,8 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=defaults.lr)
     parser.add_argument("--eval-episodes", type=int, default=100)
     args = parser.parse_args()
+    if args.output is None:
+        args.output = Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
     if args.output.exists():
         raise SystemExit(f"{args.output} exists: remove it or choose another --output")
     settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr)

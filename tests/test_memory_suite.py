@@ -38,19 +38,19 @@ def test_history_blind_expert_is_at_chance(task):
     assert abs(rate - chance) <= tolerance, (rate, chance)
 
 
-@pytest.mark.parametrize(("task", "hidden"), [("ShellGame", "ball"), ("RememberColor-5", "target")])
-def test_only_the_cue_frames_show_the_hidden_target(task, hidden):
+@pytest.mark.parametrize("task", ["ShellGame", "RememberColor-5"])
+def test_only_the_cue_frames_show_the_hidden_target(task):
     """Changing the hidden target changes the cue frames and nothing that is visible afterwards."""
     env = make_memory_env(task)
     env.reset(seed=0)
     layout = env.unwrapped
-    other = (getattr(layout, hidden) + 1) % (3 if task == "ShellGame" else 5)
+    other = (layout.answer + 1) % len(layout.options)
 
-    def frame_with(target):
-        original = getattr(layout, hidden)
-        setattr(layout, hidden, target)
+    def frame_with(answer):
+        original = layout.answer
+        layout.answer = answer
         frame = layout.render()
-        setattr(layout, hidden, original)
+        layout.answer = original
         return frame
 
     assert not np.array_equal(frame_with(other), layout.render())  # the cue shows it

@@ -49,9 +49,11 @@ def record(
 ) -> LeRobotDataset:
     """Record ``episodes`` successful expert episodes (seeds ``seed``, ``seed + 1``, ...; failed expert
     episodes are skipped, so the result is deterministic for a seed)."""
-    # Quiet encoders: SVT-AV1 and FFmpeg would print a banner for every episode.
+    # Quiet encoders: SVT-AV1 and FFmpeg would print a banner for every episode. LeRobot restores
+    # FFmpeg's native logger after each encode, so its threshold is raised too.
     os.environ.setdefault("SVT_LOG", "1")
     av.logging.set_level(av.logging.ERROR)
+    av.logging.set_libav_level(av.logging.ERROR)
     datasets.disable_progress_bars()
     env = make_memory_env(task, image_size=image_size, cue_steps=cue_steps, delay_steps=delay_steps)
     dataset = LeRobotDataset.create(

@@ -181,38 +181,20 @@ class MemoryTask(gym.Env):
         raise NotImplementedError
 
 
-class ShellGame(MemoryTask):
-    """Three identical cups; during the cue they are lifted and the ball under one of them shows."""
+class ChoiceTask(MemoryTask):
+    """After the cue and the delay, touch the one of ``self.options`` (positions) that the cue showed
+    (index ``self.answer``); touching another ends the episode as a failure."""
 
-    instruction = "touch the cup that hides the ball"
-    chance = 1 / 3
-    num_cups = 3
-    cup_radius = 0.22  # wide cups, close together: a trajectory that commits to a cup hardly misses them all
-    touch_radius = cup_radius
-
-    def _setup(self):
-        self.cups = np.array([[-0.6, 0.35], [0.0, 0.35], [0.6, 0.35]])
-        self.ball = int(self.np_random.integers(self.num_cups))
-
-    def _draw_objects(self, draw):
-        lifted = self.step_count < self.cue_steps
-        for i, cup in enumerate(self.cups):
-            if lifted:
-                self._disc(
-                    draw, cup, 2 * self.cup_radius, outline=(120, 70, 30), width=max(1, self.image_size // 32)
-                )
-                if i == self.ball:
-                    self._disc(draw, cup, self.cup_radius, fill=COLORS["red"])
-            else:
-                self._disc(draw, cup, 2 * self.cup_radius, fill=(120, 70, 30))
+    options: np.ndarray
+    answer: int
 
     def _touch(self):
         if self.step_count < self.choice_start:
             return False  # the game has not started
-        cup = self._touched(self.cups)
-        if cup is None:
+        touched = self._touched(self.options)
+        if touched is None:
             return False
-        self.success = cup == self.ball
+        self.success = touched == self.answer
         return True
 
     def _expert_target(self, blind):
@@ -220,12 +202,37 @@ class ShellGame(MemoryTask):
             return None
         if blind:
             if self._blind_guess is None:
-                self._blind_guess = int(self.expert_rng.integers(self.num_cups))
-            return self.cups[self._blind_guess]
-        return self.cups[self.ball]
+                self._blind_guess = int(self.expert_rng.integers(len(self.options)))
+            return self.options[self._blind_guess]
+        return self.options[self.answer]
 
 
-class RememberColor(MemoryTask):
+class ShellGame(ChoiceTask):
+    """Three identical cups; during the cue they are lifted and the ball under one of them shows."""
+
+    instruction = "touch the cup that hides the ball"
+    chance = 1 / 3
+    cup_radius = 0.22  # wide cups, close together: a trajectory that commits to a cup hardly misses them all
+    touch_radius = cup_radius
+
+    def _setup(self):
+        self.options = np.array([[-0.6, 0.35], [0.0, 0.35], [0.6, 0.35]])  # the cups
+        self.answer = int(self.np_random.integers(len(self.options)))  # the cup over the ball
+
+    def _draw_objects(self, draw):
+        lifted = self.step_count < self.cue_steps
+        for i, cup in enumerate(self.options):
+            if lifted:
+                self._disc(
+                    draw, cup, 2 * self.cup_radius, outline=(120, 70, 30), width=max(1, self.image_size // 32)
+                )
+                if i == self.answer:
+                    self._disc(draw, cup, self.cup_radius, fill=COLORS["red"])
+            else:
+                self._disc(draw, cup, 2 * self.cup_radius, fill=(120, 70, 30))
+
+
+class RememberColor(ChoiceTask):
     """A cube is shown in the middle, then the table is empty, then N cubes appear."""
 
     instruction = "touch the cube that has the color you were shown"
@@ -240,35 +247,17 @@ class RememberColor(MemoryTask):
     def _setup(self):
         names = list(COLORS)
         self.colors = [names[i] for i in self.np_random.choice(len(names), self.num_cubes, replace=False)]
-        self.target = int(self.np_random.integers(self.num_cubes))
+        self.answer = int(self.np_random.integers(self.num_cubes))
         # On an arc of radius 1 around the agent: every cube is reached in a straight line.
         angles = np.radians(np.linspace(150.0, 30.0, self.num_cubes))
-        self.cubes = AGENT_START + np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        self.options = AGENT_START + np.stack([np.cos(angles), np.sin(angles)], axis=1)  # the cubes
 
     def _draw_objects(self, draw):
         if self.step_count < self.cue_steps:
-            self._square(draw, (0.0, 0.3), 0.16, COLORS[self.colors[self.target]])
+            self._square(draw, (0.0, 0.3), 0.16, COLORS[self.colors[self.answer]])
         elif self.step_count >= self.choice_start:
-            for cube, color in zip(self.cubes, self.colors, strict=True):
+            for cube, color in zip(self.options, self.colors, strict=True):
                 self._square(draw, cube, 0.12, COLORS[color])
-
-    def _touch(self):
-        if self.step_count < self.choice_start:
-            return False
-        cube = self._touched(self.cubes)
-        if cube is None:
-            return False
-        self.success = cube == self.target
-        return True
-
-    def _expert_target(self, blind):
-        if self.step_count < self.choice_start:
-            return None
-        if blind:
-            if self._blind_guess is None:
-                self._blind_guess = int(self.expert_rng.integers(self.num_cubes))
-            return self.cubes[self._blind_guess]
-        return self.cubes[self.target]
 
 
 class PushButtons(MemoryTask):
