@@ -9,7 +9,7 @@ export HF_DATASETS_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
 export SVT_LOG := 1
 
-.PHONY: setup demo test lint summary clean
+.PHONY: setup demo test lint summary golden clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,11 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check lerobot_policy_memoryvla tests examples benchmarks
 	$(VENV)/bin/ruff format --check lerobot_policy_memoryvla tests examples benchmarks
+
+# Regenerate the pinned outputs of tests/test_golden.py after an intended change: make golden REASON="..."
+golden: $(STAMP)
+	@if [ -z "$(REASON)" ]; then echo 'Say why the outputs change: make golden REASON="..."' >&2; exit 1; fi
+	$(VENV)/bin/python tests/golden.py --reason "$(REASON)"
 
 summary: $(STAMP)
 	$(VENV)/bin/python -m lerobot_policy_memoryvla.summary --preset paper

@@ -22,6 +22,8 @@ from torch import Tensor, nn
 from torchvision.transforms import InterpolationMode
 from transformers import AutoConfig, AutoModel
 
+from .validation import load_pretrained
+
 
 def build_featurizer(name: str, kwargs: dict[str, Any], weights: str | None) -> nn.Module:
     """A timm ViT cut after its second-to-last block (the last block, final norm and heads are unused).
@@ -112,7 +114,7 @@ def build_llm(llm_config: dict[str, Any], name_or_path: str | None) -> nn.Module
     config = AutoConfig.for_model(**llm_config)
     if name_or_path is None:
         return AutoModel.from_config(config)
-    return AutoModel.from_pretrained(name_or_path, config=config, dtype=torch.float32)
+    return load_pretrained(AutoModel.from_pretrained, name_or_path, "LLM", config=config, dtype=torch.float32)
 
 
 class VisionLanguageCognition(nn.Module):

@@ -205,7 +205,7 @@ class MemoryVLAConfig(PreTrainedConfig):
         augment_images: the paper's augmentation (random resized crop of 90% area, brightness, contrast,
             saturation, hue), drawn once per window, training only.
         fps: dataset frame rate, used to turn sample timestamps into frame indices. None = taken from the
-            dataset when the policy is built for training.
+            dataset when the policy is built for training; a value other than the dataset's is an error.
 
     Memory-conditioned action expert (section 3.4)
         chunk_size: actions predicted per model call (T).
@@ -404,7 +404,11 @@ class MemoryVLAConfig(PreTrainedConfig):
             # A user-chosen LM: its architecture comes from its own config.json (local dir or hub).
             from transformers import AutoConfig
 
-            self.llm_config = AutoConfig.from_pretrained(self.llm_name_or_path).to_dict()
+            from .validation import load_pretrained
+
+            self.llm_config = load_pretrained(
+                AutoConfig.from_pretrained, self.llm_name_or_path, "LLM config"
+            ).to_dict()
         for name, value in preset.items():
             if getattr(self, name) is None:
                 setattr(self, name, value)

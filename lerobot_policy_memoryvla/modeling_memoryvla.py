@@ -8,11 +8,19 @@ that inference uses.
 
 from __future__ import annotations
 
+import math
+from pathlib import Path
+
 import torch
 import torchvision.transforms.v2.functional as TF
 from einops import repeat
+from huggingface_hub import hf_hub_download
+from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
+from huggingface_hub.errors import RemoteEntryNotFoundError
+from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from safetensors import safe_open
 from torch import Tensor, nn
 from torchvision.transforms import RandomResizedCrop
 
@@ -21,6 +29,45 @@ from .cognition import DinoSigLIPBackbone, VisionLanguageCognition, build_featur
 from .configuration_memoryvla import MemoryVLAConfig, chunk_index_table
 from .ensemble import EnsembleState
 from .memory import MemoryState, PerceptualCognitiveMemory
+from .processor_memoryvla import check_saved_processors
+from .validation import check_camera_image, check_finite
+
+_HUB_KWARGS = ("revision", "cache_dir", "force_download", "proxies", "token", "local_files_only")
+# The first weight that depends on the action size: Linear(action_dim -> hidden) of the DiT.
+_ACTION_INPUT_WEIGHT = "model.action_expert.net.x_embedder.weight"
+
+
+def _checkpoint_file(name_or_path, filename: str, **hub_kwargs) -> Path | None:
+    """Local path of ``filename`` in a checkpoint folder or hub repository; None when it has no such file."""
+    if Path(name_or_path).is_dir():
+        path = Path(name_or_path) / filename
+        return path if path.is_file() else None
+    try:
+        return Path(hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs))
+    except RemoteEntryNotFoundError:
+        return None
+
+
+def _check_weights_file(path: Path, config: MemoryVLAConfig) -> None:
+    """Reads only the header of ``model.safetensors``: readable and complete, and its action layers have
+    the config's action size (a mismatch otherwise surfaces as a list of size errors of the load)."""
+    try:
+        with safe_open(path, "pt") as f:
+            shapes = {name: f.get_slice(name).get_shape() for name in f.keys()}  # noqa: SIM118 (safe_open is not iterable)
+    except Exception as error:  # safetensors raises its own error type for every kind of damage
+        raise ValueError(
+            f"{path} ({path.stat().st_size} bytes) is not a readable safetensors file, truncated or corrupt "
+            f"({error}); copy or download it again."
+        ) from error
+    action_in = shapes.get(_ACTION_INPUT_WEIGHT)
+    if action_in is None:
+        raise KeyError(f"{path} has no {_ACTION_INPUT_WEIGHT!r}: it is not a MemoryVLA policy's weights.")
+    if action_in[1] != config.action_dim:
+        raise ValueError(
+            f"{path} predicts {action_in[1]}-D actions, but output_features['action'] asks for "
+            f"{config.action_dim}-D (make_policy takes it from the env or dataset): the checkpoint was "
+            "trained for another action space."
+        )
 
 
 class MemoryVLA(nn.Module):
@@ -147,21 +194,54 @@ class MemoryVLAPolicy(PreTrainedPolicy):
     ):
         """Build the policy; ``load_pretrained_weights`` loads the backbone/LLM weights named by the
         config (False when the weights come from a MemoryVLA checkpoint instead)."""
+        if not isinstance(config, MemoryVLAConfig):
+            raise TypeError(
+                f"MemoryVLAPolicy needs a MemoryVLAConfig, got {type(config).__name__} "
+                f"(policy type {getattr(config, 'type', None)!r})."
+            )
         super().__init__(config)
         config.validate_features()
-        if config.fps is None and dataset_meta is not None:
-            config.fps = float(dataset_meta.fps)
+        if dataset_meta is not None:
+            if config.fps is None:
+                config.fps = float(dataset_meta.fps)
+            elif not math.isclose(config.fps, dataset_meta.fps):
+                raise ValueError(
+                    f"`fps` is {config.fps} but the dataset records at {dataset_meta.fps} fps: memory timesteps "
+                    f"(frame index / memory_stride) would count in another unit than the model calls at "
+                    f"inference. Set --policy.fps={dataset_meta.fps} and choose `memory_stride` as the "
+                    "dataset frames between two model calls."
+                )
         self.config = config
         self.model = MemoryVLA(config, load_pretrained_weights=load_pretrained_weights)
         self.register_buffer("_chunk_index", torch.tensor(chunk_index_table(config)), persistent=False)
         self._clear_state()
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+    def from_pretrained(cls, pretrained_name_or_path, *, config: MemoryVLAConfig | None = None, **kwargs):
+        """Load a checkpoint (local folder or hub id), checked before the network is built: the config is
+        a MemoryVLA one, ``model.safetensors`` is complete and predicts the config's action size (which
+        ``make_policy`` sets from the env), and the saved processors hold every step the policy needs."""
         # All weights are in the checkpoint: do not fetch the backbones again, and load strictly.
         kwargs.setdefault("load_pretrained_weights", False)
         kwargs.setdefault("strict", True)
-        return super().from_pretrained(pretrained_name_or_path, **kwargs)
+        hub = {k: kwargs[k] for k in _HUB_KWARGS if k in kwargs}
+        if config is None:
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
+        if not isinstance(config, MemoryVLAConfig):
+            raise TypeError(
+                f"{pretrained_name_or_path} holds a {getattr(config, 'type', type(config).__name__)!r} policy, "
+                "not a MemoryVLA one; load it with its own policy class (lerobot's make_policy picks it)."
+            )
+
+        def resolve(filename: str) -> Path | None:
+            return _checkpoint_file(pretrained_name_or_path, filename, **hub)
+
+        weights = resolve(SAFETENSORS_SINGLE_FILE)
+        if weights is None:
+            raise FileNotFoundError(f"{pretrained_name_or_path} has no {SAFETENSORS_SINGLE_FILE}.")
+        _check_weights_file(weights, config)
+        check_saved_processors(config, resolve)
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     # Recurrent state ----------------------------------------------------------------------------------
 
@@ -198,14 +278,19 @@ class MemoryVLAPolicy(PreTrainedPolicy):
     def memory_state(self) -> MemoryState | None:
         return self._memory
 
-    def episode_state(self) -> dict[str, Tensor]:
-        """Tensors to resume the running episodes elsewhere: the banks and the call counters.
+    def episode_state(self, rows: list[int] | Tensor | None = None) -> dict[str, Tensor]:
+        """Tensors to resume the running episodes elsewhere: the banks and the call counters, of every row
+        or of the rows ``rows`` (in that order).
 
         Queued actions are not included: a restored policy starts with a model call.
         """
         if self._memory is None:
             return {}
-        return {**self._memory.state_dict(), "calls": self._calls}
+        memory, calls = self._memory, self._calls
+        if rows is not None:
+            index = torch.as_tensor(rows, dtype=torch.long, device=calls.device)
+            memory, calls = memory.select_rows(index), calls.index_select(0, index)
+        return {**memory.state_dict(), "calls": calls}
 
     def load_episode_state(self, state: dict[str, Tensor]) -> None:
         device = next(self.parameters()).device
@@ -241,6 +326,18 @@ class MemoryVLAPolicy(PreTrainedPolicy):
 
     # Inference ----------------------------------------------------------------------------------------
 
+    def _camera(self, batch: dict[str, Tensor], ndim: int | None) -> Tensor:
+        """The model's camera image, checked (see ``check_camera_image``)."""
+        key = self.config.camera_key
+        if key not in batch:
+            cameras = sorted(k for k in batch if k.startswith("observation.image"))
+            raise KeyError(
+                f"The batch has no camera {key!r} (the policy's image_key); it has {cameras}. Rename yours "
+                "with --rename_map or set --policy.image_key."
+            )
+        check_camera_image(batch[key], key, ndim)
+        return batch[key]
+
     def _encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         images = batch[self.config.camera_key]
         for key in (OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK):
@@ -252,12 +349,9 @@ class MemoryVLAPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def _model_call(self, batch: dict[str, Tensor], rows: Tensor | None = None, noise: Tensor | None = None):
-        """One model call for all rows, or for the rows ``rows`` only: a memory step and a sampled chunk."""
+        """One model call for all rows, or for the rows ``rows`` only: a memory step and a sampled chunk.
+        The camera has been checked by the caller."""
         images = batch[self.config.camera_key]
-        if images.ndim != 4:
-            raise ValueError(
-                f"{self.config.camera_key!r} must be [B, 3, H, W] at inference, got {tuple(images.shape)}."
-            )
         self._ensure_state(images.shape[0], images.device)
         if rows is not None:
             keys = (self.config.camera_key, OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK)
@@ -282,15 +376,16 @@ class MemoryVLAPolicy(PreTrainedPolicy):
 
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """[B, chunk_size, A] normalised actions for the current observation; one memory step."""
+        self._camera(batch, ndim=4)
         return self._model_call(batch, noise=kwargs.get("noise"))
 
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """[B, A]: the next queued action; the model is called whenever a row's queue runs empty."""
+        images = self._camera(batch, ndim=4)
         if self.config.action_ensemble:
             chunk = self._model_call(batch, noise=kwargs.get("noise"))
             action, self._ensemble = self._ensemble.step(chunk, self.config.ensemble_alpha)
             return action
-        images = batch[self.config.camera_key]
         self._ensure_state(images.shape[0], images.device)
         n = self.config.n_action_steps
         empty = self._queue_pos >= n  # [B]
@@ -317,7 +412,15 @@ class MemoryVLAPolicy(PreTrainedPolicy):
             raise KeyError("Training batch has no 'timestamp' (needed for the memory timesteps).")
         if self.config.fps is None:
             raise ValueError("`fps` is unknown: build the policy with dataset_meta or set --policy.fps.")
-        frame = torch.round(batch["timestamp"].float() * self.config.fps)  # [B]
+        exact = batch["timestamp"].double() * self.config.fps  # [B]
+        frame = torch.round(exact)
+        worst = int((exact - frame).abs().argmax())
+        if abs(float(exact[worst] - frame[worst])) > 0.1:
+            raise ValueError(
+                f"Timestamp {float(batch['timestamp'][worst]):.4f} s x fps {self.config.fps} = "
+                f"{float(exact[worst]):.3f} is not a whole frame: `fps` does not match the dataset's."
+            )
+        frame = frame.float()
         offsets = torch.tensor(self.config.window_offsets, device=frame.device, dtype=frame.dtype)
         return (frame[:, None] + offsets) / self.config.memory_stride  # [B, W]
 
@@ -327,9 +430,13 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         ``reduction="none"`` returns the per-sample loss [B] (LeRobot's sample weighting).
         """
         key = self.config.camera_key
-        images = batch[key]  # [B, W, 3, H, W]
+        images = self._camera(batch, ndim=None)  # [B, W, 3, H, W] (or [B, 3, H, W] for W = 1)
         if images.ndim == 4:
             images = images[:, None]
+        if images.ndim != 5:
+            raise ValueError(
+                f"Camera {key!r} must be [B, W, 3, H, W] in training, got {tuple(images.shape)}."
+            )
         B, W = images.shape[:2]
         if self.config.memory_window != W:
             raise ValueError(
@@ -346,7 +453,10 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         p, c = self.model.cognition(images.flatten(0, 1), tokens, mask)  # [B*W, N_p, d_p], [B*W, 1, d_c]
         p, c = p.unflatten(0, (B, W)), c.unflatten(0, (B, W))
 
+        if ACTION not in batch:
+            raise KeyError(f"The training batch has no {ACTION!r}; it has {sorted(batch)}.")
         actions = batch[ACTION]  # [B, T_loaded, A]
+        check_finite(actions, ACTION, batch)
         action_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(actions.shape[:2], dtype=torch.bool))
         chunks = actions[:, self._chunk_index]  # [B, S, T, A]
         chunk_pad = action_pad.to(actions.device)[:, self._chunk_index]  # [B, S, T]

@@ -12,7 +12,9 @@ the tokenizer's source (hub or local directory) again.
 from __future__ import annotations
 
 import copy
+import json
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +23,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 import torchvision.transforms.v2.functional as TF
-from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.configs import FeatureType, NormalizationMode, PipelineFeatureType, PolicyFeature
 from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor import (
     ObservationProcessorStep,
@@ -32,13 +34,19 @@ from lerobot.processor import (
     TokenizerProcessorStep,
 )
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
-from lerobot.utils.constants import ACTION
+from lerobot.processor.normalize_processor import NormalizerProcessorStep, UnnormalizerProcessorStep
+from lerobot.utils.constants import (
+    ACTION,
+    POLICY_POSTPROCESSOR_DEFAULT_NAME,
+    POLICY_PREPROCESSOR_DEFAULT_NAME,
+)
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers
 from torch import Tensor
 from torchvision.transforms import InterpolationMode
 from transformers import AutoTokenizer, PreTrainedTokenizerFast
 
 from .configuration_memoryvla import MemoryVLAConfig
+from .validation import check_camera_image, load_pretrained
 
 PROMPT_TEMPLATE = "In: What action should the robot take to {}?\nOut: "
 
@@ -79,9 +87,28 @@ class MemoryVLAPromptTokenizerStep(TokenizerProcessorStep):
             raise ValueError(f"max_length must hold BOS, a prompt and EOS, got {self.max_length}.")
         source = self.tokenizer
         if source is None and self.tokenizer_name is not None:
-            source = AutoTokenizer.from_pretrained(self.tokenizer_name)
+            source = load_pretrained(AutoTokenizer.from_pretrained, self.tokenizer_name, "tokenizer")
         if source is not None:
             self._adopt(source)
+        self._warned_empty_task = False
+
+    def get_task(self, transition: EnvTransition) -> list[str]:
+        data = transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
+        if data.get(self.task_key) is None:
+            raise KeyError(
+                f"The observation has no {self.task_key!r} (the language instruction MemoryVLA reads; "
+                f"lerobot-eval takes it from the env). Got complementary keys {sorted(data)}; pass "
+                f"{self.task_key}='' for an env without instructions."
+            )
+        task = data[self.task_key]
+        tasks = [task] if isinstance(task, str) else list(task) if isinstance(task, (list, tuple)) else None
+        if tasks is None or not all(isinstance(t, str) for t in tasks):
+            raise TypeError(f"{self.task_key!r} must be a string or a list of strings, got {task!r}.")
+        if not self._warned_empty_task and any(not t.strip() for t in tasks):
+            # Allowed (PushT has no instruction): the prompt then carries no task, only the image.
+            logging.warning("Empty %r: MemoryVLA's prompt will hold no instruction.", self.task_key)
+            self._warned_empty_task = True
+        return tasks
 
     def _adopt(self, tokenizer) -> None:
         backend = getattr(tokenizer, "backend_tokenizer", None)
@@ -140,7 +167,11 @@ class MemoryVLAPromptTokenizerStep(TokenizerProcessorStep):
 @dataclass
 @ProcessorStepRegistry.register(name="memoryvla_resize_image")
 class MemoryVLAResizeImageStep(ObservationProcessorStep):
-    """Resizes the model's camera image ([..., 3, H, W] in [0, 1], any leading dims) to size x size."""
+    """Resizes the model's camera image ([..., 3, H, W], any leading dims) to size x size.
+
+    Float images must be in [0, 1]; uint8 images (0-255) are converted to that. Anything else (channel-last,
+    NaN/inf, another value range) is an error that names the camera.
+    """
 
     image_key: str = "observation.image"
     size: int = 224
@@ -149,6 +180,9 @@ class MemoryVLAResizeImageStep(ObservationProcessorStep):
         if self.image_key not in observation:
             raise KeyError(f"Camera {self.image_key!r} not in the observation (keys: {sorted(observation)}).")
         image = observation[self.image_key]
+        if isinstance(image, Tensor) and image.dtype == torch.uint8:
+            image = image.float() / 255  # 0-255 camera frames -> [0, 1]
+        check_camera_image(image, self.image_key)
         if tuple(image.shape[-2:]) != (self.size, self.size):
             image = TF.resize(
                 image, [self.size, self.size], interpolation=InterpolationMode.BICUBIC, antialias=True
@@ -264,6 +298,86 @@ def _without_gripper_normalisation(stats: dict, index: int) -> dict:
     q01, q99 = (np.array(np.asarray(stats[ACTION][k], dtype=np.float64)) for k in ("q01", "q99"))
     q01[index], q99[index] = -1.0, 1.0
     return _with_action_stats(stats, q01=q01, q99=q99)
+
+
+# The statistics each normalisation mode reads; a saved (un)normaliser without them passes actions through
+# unchanged, which turns an evaluation into a silent 0%.
+_STATS_OF_MODE = {
+    NormalizationMode.MIN_MAX: ("min", "max"),
+    NormalizationMode.MEAN_STD: ("mean", "std"),
+    NormalizationMode.QUANTILES: ("q01", "q99"),
+    NormalizationMode.QUANTILE10: ("q10", "q90"),
+    NormalizationMode.IDENTITY: (),
+}
+
+
+def required_processor_steps(config: MemoryVLAConfig) -> dict[str, list[str]]:
+    """Registry names of the steps each saved pipeline of this config must hold (what the factory builds
+    and the policy cannot run correctly without), keyed by pipeline name."""
+    pre = [MemoryVLAPromptTokenizerStep, MemoryVLAResizeImageStep, NormalizerProcessorStep]
+    post = [MemoryVLAClipActionStep, UnnormalizerProcessorStep]
+    if config.gripper_index is not None and config.binarize_gripper:
+        post.append(MemoryVLABinarizeGripperStep)
+    return {
+        POLICY_PREPROCESSOR_DEFAULT_NAME: [step._registry_name for step in pre],
+        POLICY_POSTPROCESSOR_DEFAULT_NAME: [step._registry_name for step in post],
+    }
+
+
+def check_saved_processors(config: MemoryVLAConfig, resolve: Callable[[str], Path | None]) -> None:
+    """Checks the saved pipelines of a checkpoint against ``config`` before anything runs on them.
+
+    ``resolve(filename)`` gives the local path of a checkpoint file, or None when the checkpoint has no
+    such file (a policy saved without processors is not checked). Raises naming the file and the missing
+    step, the camera or image size that disagrees with the config, or the action statistics missing from
+    a (un)normaliser's state.
+    """
+    from safetensors import safe_open
+
+    action_stats = _STATS_OF_MODE[config.normalization_mapping["ACTION"]]
+    for name, required in required_processor_steps(config).items():
+        path = resolve(f"{name}.json")
+        if path is None:
+            continue
+        steps = json.loads(Path(path).read_text()).get("steps", [])
+        names = [step.get("registry_name") for step in steps]
+        missing = [step for step in required if step not in names]
+        if missing:
+            raise ValueError(
+                f"{path} lacks the step(s) {missing} that a MemoryVLA {name} needs (it has {names}). "
+                "Restore the file from the training checkpoint, or rebuild it with "
+                "make_memoryvla_pre_post_processors(config, dataset_stats)."
+            )
+        for step in steps:
+            registry, step_config = step.get("registry_name"), step.get("config", {})
+            if registry == MemoryVLAResizeImageStep._registry_name:
+                saved = (step_config.get("image_key"), step_config.get("size"))
+                if saved != (config.camera_key, config.image_size):
+                    raise ValueError(
+                        f"{path}: the image step reads camera {saved[0]!r} at {saved[1]} px, but the policy "
+                        f"config has camera {config.camera_key!r} at {config.image_size} px."
+                    )
+            state_names: set[str] = set()
+            if "state_file" in step:
+                state_path = resolve(step["state_file"])
+                if state_path is not None:
+                    with safe_open(state_path, "pt") as f:
+                        state_names = set(f.keys())
+            if registry in (NormalizerProcessorStep._registry_name, UnnormalizerProcessorStep._registry_name):
+                absent = [
+                    f"{ACTION}.{stat}" for stat in action_stats if f"{ACTION}.{stat}" not in state_names
+                ]
+                if absent:
+                    raise ValueError(
+                        f"{path}: step {registry!r} has no {absent} in its state "
+                        f"({step.get('state_file', 'no state file')}); without them the actions would not "
+                        "be (un)normalised."
+                    )
+            if (
+                registry == MemoryVLAPromptTokenizerStep._registry_name
+                and "tokenizer_json" not in state_names
+            ):
+                raise ValueError(f"{path}: the prompt tokenizer step has no saved tokenizer in its state.")
 
 
 def make_memoryvla_pre_post_processors(

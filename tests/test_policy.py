@@ -6,38 +6,19 @@ import pytest
 import torch
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-from helpers import IMAGE_KEY, make_config, make_policy, observation_batch, processors, training_batch
+from helpers import (
+    IMAGE_KEY,
+    episode,
+    make_config,
+    make_policy,
+    noise_for,
+    observation_batch,
+    prepared,
+    processors,
+    rollout,
+    training_batch,
+)
 from lerobot_policy_memoryvla import MemoryVLAPolicy
-
-
-def prepared(policy, raw):
-    pre, _ = processors(policy.config)
-    return pre(raw)
-
-
-def noise_for(policy, batch_size, seed):
-    g = torch.Generator().manual_seed(seed)
-    return torch.randn(batch_size, policy.config.chunk_size, policy.config.action_dim, generator=g)
-
-
-def rollout(policy, frames, seed=0):
-    """Actions of select_action over `frames` (list of prepared batches), with fixed per-call noise."""
-    actions, calls = [], 0
-    with torch.inference_mode():
-        for batch in frames:
-            empty = policy._queue_pos is None or bool(
-                (policy._queue_pos >= policy.config.n_action_steps).all()
-            )
-            noise = noise_for(policy, batch[IMAGE_KEY].shape[0], seed + calls) if empty else None
-            calls += int(empty)
-            actions.append(policy.select_action(batch, noise=noise))
-    return torch.stack(actions, 1)
-
-
-def episode(policy, steps, batch_size=2, seed=0):
-    return [
-        prepared(policy, observation_batch(policy.config, batch_size, seed=seed + t)) for t in range(steps)
-    ]
 
 
 def test_policy_is_found_by_lerobot():

@@ -17,6 +17,7 @@ from lerobot_policy_memoryvla.processor_memoryvla import (
     MemoryVLAResizeImageStep,
     build_byte_level_tokenizer,
     make_memoryvla_pre_post_processors,
+    required_processor_steps,
 )
 
 
@@ -173,3 +174,13 @@ def test_action_quantiles_are_those_of_the_whole_dataset(tmp_path):
     pre, _ = make_memoryvla_pre_post_processors(legacy, meta.stats, meta)
     out = pre({IMAGE_KEY: torch.rand(1, 3, 96, 96), "task": ["x"], "action": torch.tensor([[-0.95, 0.0]])})
     assert out["action"][0, 0].item() == -1.0  # clipped under stats.json's percentiles
+
+
+@pytest.mark.parametrize("gripper_index", [None, 6])
+def test_checked_steps_are_steps_the_factory_builds(gripper_index):
+    config = make_config(gripper_index=gripper_index)
+    required = required_processor_steps(config)
+    for pipeline in processors(config):
+        built = [type(step)._registry_name for step in pipeline.steps]
+        assert set(required[pipeline.name]) <= set(built), (pipeline.name, built)
+    assert ("memoryvla_binarize_gripper" in required["policy_postprocessor"]) == (gripper_index is not None)
