@@ -197,6 +197,26 @@ class ActionExpert(nn.Module):
             **schedule,
         )
 
+    @classmethod
+    def from_config(cls, config) -> ActionExpert:
+        """The action expert a :class:`MemoryVLAConfig` describes."""
+        return cls(
+            action_dim=config.action_dim,
+            chunk_size=config.chunk_size,
+            cognitive_dim=config.cognitive_dim,
+            perceptual_dim=config.perceptual_dim,
+            hidden_size=config.dit_hidden_size,
+            depth=config.dit_depth,
+            num_heads=config.dit_num_heads,
+            mlp_ratio=config.dit_mlp_ratio,
+            perception_attention=config.perception_attention,
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule=config.beta_schedule,
+            repeated_diffusion_steps=config.repeated_diffusion_steps,
+            cfg_dropout=config.cfg_dropout,
+            clip_sample=config.clip_sample,
+        )
+
     @property
     def num_train_timesteps(self) -> int:
         return self.noise_scheduler.config.num_train_timesteps

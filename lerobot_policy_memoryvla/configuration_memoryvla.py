@@ -173,13 +173,22 @@ class MemoryVLAConfig(PreTrainedConfig):
         llm_name_or_path: hub id or local directory of the LM weights (`AutoModel.from_pretrained`);
             None = random init from `llm_config`. Used only when building a fresh policy. Preset.
         tokenizer_name_or_path: hub id or local directory of the tokenizer; None = `llm_name_or_path`, or
-            the built-in byte-level tokenizer when that is None too. The tokenizer is embedded in the
+            the built-in byte-level tokenizer when that is None too. With `pretrained_vlm` the tokenizer
+            saved in that checkpoint is used instead. The tokenizer is embedded in the
             saved preprocessor, so checkpoints never need it again.
         tokenizer_max_length: padded length of the tokenized prompt (BOS + prompt + EOS). Preset.
         perceptual_dim: channels d_p of the 256 (16x16) perceptual tokens after the SE bottleneck. Preset.
         perceptual_squeeze_dim: channels of the squeeze-excitation gate inside the bottleneck.
         freeze_vision_backbones / freeze_llm: exclude those parameters from training (the paper trains
             everything).
+        pretrained_vlm: a MemoryVLA checkpoint (folder or hub id, e.g. made by ``convert openvla`` or
+            ``convert cogact``) whose vision backbones, projector and LLM initialise a fresh policy: the
+            paper's starting points (OpenVLA-7B for LIBERO, CogACT-Large for Bridge/Fractal). Used only when
+            a policy is built fresh, and then instead of `dino_weights`/`siglip_weights`/`llm_name_or_path`.
+        pretrained_action_expert: likewise for the DiT action expert (``convert cogact``: CogACT's DiT, with
+            MemoryVLA's perception attention freshly initialised).
+        converted_from: set by the converter: which authors' checkpoint these weights came from
+            (informational, shown in the model card).
         gradient_checkpointing: recompute LLM activations in the backward pass to save memory.
 
     Perceptual-Cognitive Memory Bank (section 3.3)
@@ -263,6 +272,9 @@ class MemoryVLAConfig(PreTrainedConfig):
     perceptual_squeeze_dim: int = 32
     freeze_vision_backbones: bool = False
     freeze_llm: bool = False
+    pretrained_vlm: str | None = None
+    pretrained_action_expert: str | None = None
+    converted_from: str | None = None
     gradient_checkpointing: bool = False
 
     # Perceptual-Cognitive Memory Bank.

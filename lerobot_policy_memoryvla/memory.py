@@ -325,6 +325,23 @@ class PerceptualCognitiveMemory(nn.Module):
         )
         self.cog_mem_bank = MemoryStream(cognitive_dim, 1, **common) if use_cognitive else None
 
+    @classmethod
+    def from_config(cls, config, num_perceptual_tokens: int) -> PerceptualCognitiveMemory:
+        """The PCMB a :class:`MemoryVLAConfig` describes."""
+        return cls(
+            perceptual_dim=config.perceptual_dim,
+            num_perceptual_tokens=num_perceptual_tokens,
+            cognitive_dim=config.cognitive_dim,
+            memory_type=config.memory_type,
+            capacity=config.memory_length,
+            num_layers=config.n_retrieval_layers,
+            num_heads=config.memory_num_heads,
+            timestep_encoding=config.memory_timestep_encoding,
+            fusion=config.memory_fusion,
+            consolidation=config.memory_consolidation,
+            write=config.memory_write,
+        )
+
     def empty_state(self, batch_size: int, *, device=None, dtype=None) -> MemoryState:
         def bank(stream):
             return None if stream is None else stream.empty_bank(batch_size, device=device, dtype=dtype)

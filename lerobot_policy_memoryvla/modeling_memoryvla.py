@@ -8,15 +8,14 @@ that inference uses.
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 
 import torch
 import torchvision.transforms.v2.functional as TF
 from einops import repeat
-from huggingface_hub import hf_hub_download
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
-from huggingface_hub.errors import RemoteEntryNotFoundError
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
@@ -28,24 +27,23 @@ from .action_expert import ActionExpert
 from .cognition import DinoSigLIPBackbone, VisionLanguageCognition, build_featurizer, build_llm
 from .configuration_memoryvla import MemoryVLAConfig, chunk_index_table
 from .ensemble import EnsembleState
+from .hub import checkpoint_file, model_card, read_eval_info
 from .memory import MemoryState, PerceptualCognitiveMemory
 from .processor_memoryvla import check_saved_processors
 from .validation import check_camera_image, check_finite
 
+# What each starting-point field of the config initialises (state-dict prefixes of the policy).
+_STARTING_POINTS = {
+    "pretrained_vlm": (
+        "model.cognition.vision_backbone.",
+        "model.cognition.projector.",
+        "model.cognition.llm.",
+    ),
+    "pretrained_action_expert": ("model.action_expert.",),
+}
 _HUB_KWARGS = ("revision", "cache_dir", "force_download", "proxies", "token", "local_files_only")
 # The first weight that depends on the action size: Linear(action_dim -> hidden) of the DiT.
 _ACTION_INPUT_WEIGHT = "model.action_expert.net.x_embedder.weight"
-
-
-def _checkpoint_file(name_or_path, filename: str, **hub_kwargs) -> Path | None:
-    """Local path of ``filename`` in a checkpoint folder or hub repository; None when it has no such file."""
-    if Path(name_or_path).is_dir():
-        path = Path(name_or_path) / filename
-        return path if path.is_file() else None
-    try:
-        return Path(hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs))
-    except RemoteEntryNotFoundError:
-        return None
 
 
 def _check_weights_file(path: Path, config: MemoryVLAConfig) -> None:
@@ -75,7 +73,8 @@ class MemoryVLA(nn.Module):
 
     def __init__(self, config: MemoryVLAConfig, load_pretrained_weights: bool = False):
         super().__init__()
-        load = load_pretrained_weights
+        # Backbone and LLM weights from timm / the hub, unless a converted VLM replaces them afterwards.
+        load = load_pretrained_weights and config.pretrained_vlm is None
         vision = DinoSigLIPBackbone(
             build_featurizer(config.dino_backbone, config.dino_kwargs, config.dino_weights if load else None),
             build_featurizer(
@@ -88,35 +87,8 @@ class MemoryVLA(nn.Module):
         self.cognition = VisionLanguageCognition(
             vision, llm, config.perceptual_dim, config.perceptual_squeeze_dim
         )
-        self.memory = PerceptualCognitiveMemory(
-            perceptual_dim=config.perceptual_dim,
-            num_perceptual_tokens=self.cognition.num_perceptual_tokens,
-            cognitive_dim=config.cognitive_dim,
-            memory_type=config.memory_type,
-            capacity=config.memory_length,
-            num_layers=config.n_retrieval_layers,
-            num_heads=config.memory_num_heads,
-            timestep_encoding=config.memory_timestep_encoding,
-            fusion=config.memory_fusion,
-            consolidation=config.memory_consolidation,
-            write=config.memory_write,
-        )
-        self.action_expert = ActionExpert(
-            action_dim=config.action_dim,
-            chunk_size=config.chunk_size,
-            cognitive_dim=config.cognitive_dim,
-            perceptual_dim=config.perceptual_dim,
-            hidden_size=config.dit_hidden_size,
-            depth=config.dit_depth,
-            num_heads=config.dit_num_heads,
-            mlp_ratio=config.dit_mlp_ratio,
-            perception_attention=config.perception_attention,
-            num_train_timesteps=config.num_train_timesteps,
-            beta_schedule=config.beta_schedule,
-            repeated_diffusion_steps=config.repeated_diffusion_steps,
-            cfg_dropout=config.cfg_dropout,
-            clip_sample=config.clip_sample,
-        )
+        self.memory = PerceptualCognitiveMemory.from_config(config, self.cognition.num_perceptual_tokens)
+        self.action_expert = ActionExpert.from_config(config)
         vision.requires_grad_(not config.freeze_vision_backbones)
         llm.requires_grad_(not config.freeze_llm)
 
@@ -213,6 +185,8 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                 )
         self.config = config
         self.model = MemoryVLA(config, load_pretrained_weights=load_pretrained_weights)
+        if load_pretrained_weights:
+            self._load_starting_points()
         self.register_buffer("_chunk_index", torch.tensor(chunk_index_table(config)), persistent=False)
         self._clear_state()
 
@@ -234,14 +208,68 @@ class MemoryVLAPolicy(PreTrainedPolicy):
             )
 
         def resolve(filename: str) -> Path | None:
-            return _checkpoint_file(pretrained_name_or_path, filename, **hub)
+            return checkpoint_file(pretrained_name_or_path, filename, **hub)
 
         weights = resolve(SAFETENSORS_SINGLE_FILE)
         if weights is None:
             raise FileNotFoundError(f"{pretrained_name_or_path} has no {SAFETENSORS_SINGLE_FILE}.")
         _check_weights_file(weights, config)
-        check_saved_processors(config, resolve)
+        # lerobot-train hands the dataset's statistics over and replaces the saved ones with them.
+        check_saved_processors(config, resolve, require_action_stats=kwargs.get("dataset_stats") is None)
         return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+
+    def _load_starting_points(self) -> None:
+        """Initialises a fresh policy from converted checkpoints (``pretrained_vlm``,
+        ``pretrained_action_expert``), one tensor at a time, every key and shape checked."""
+        own = self.state_dict()
+        for field, prefixes in _STARTING_POINTS.items():
+            source = getattr(self.config, field)
+            if source is None:
+                continue
+            try:
+                weights = checkpoint_file(source, SAFETENSORS_SINGLE_FILE)
+            except Exception as error:  # not a folder here, and no hub repository could be read
+                raise FileNotFoundError(
+                    f"`{field}` {source!r} is neither a local checkpoint folder nor a reachable hub repository; "
+                    "make one with `python -m lerobot_policy_memoryvla.convert` (README: Start from pretrained weights)."
+                ) from error
+            if weights is None:
+                raise FileNotFoundError(f"`{field}` {source!r} has no {SAFETENSORS_SINGLE_FILE}.")
+            wanted = [k for k in own if k.startswith(prefixes)]
+            with safe_open(weights, "pt") as f:
+                available = set(f.keys())
+                missing = [k for k in wanted if k not in available]
+                if missing:
+                    raise KeyError(f"`{field}` {source!r} lacks {len(missing)} tensors, e.g. {missing[:3]}.")
+                for key in wanted:
+                    shape = tuple(f.get_slice(key).get_shape())
+                    if shape != tuple(own[key].shape):
+                        raise ValueError(
+                            f"`{field}` {source!r}: {key} has shape {shape}, this policy expects "
+                            f"{tuple(own[key].shape)}; the sizes of the two configs differ."
+                        )
+                    with torch.no_grad():
+                        own[key].copy_(f.get_tensor(key))
+            logging.info("Initialised %d tensors (%s) from %s.", len(wanted), ", ".join(prefixes), source)
+        if self.config.preset == "paper" and self.config.pretrained_vlm is None:
+            logging.warning(
+                "Building the paper preset from timm's ViTs and the base LLM: not the paper's starting point "
+                "(OpenVLA-7B for LIBERO, CogACT-Large for Bridge/Fractal). Convert one with "
+                "`python -m lerobot_policy_memoryvla.convert` and pass --policy.pretrained_vlm=<folder>."
+            )
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """Our card instead of LeRobot's template (which knows only in-tree policies); see ``hub.model_card``."""
+        return model_card(
+            self.config,
+            repo_id=self.config.repo_id,
+            dataset_repo_id=dataset_repo_id,
+            steps=getattr(cfg, "steps", None),
+            batch_size=getattr(cfg, "batch_size", None),
+            license=license,
+            tags=tags,
+            eval_info=read_eval_info(getattr(cfg, "output_dir", None)),
+        )
 
     # Recurrent state ----------------------------------------------------------------------------------
 

@@ -46,6 +46,7 @@ from torchvision.transforms import InterpolationMode
 from transformers import AutoTokenizer, PreTrainedTokenizerFast
 
 from .configuration_memoryvla import MemoryVLAConfig
+from .hub import checkpoint_file
 from .validation import check_camera_image, load_pretrained
 
 PROMPT_TEMPLATE = "In: What action should the robot take to {}?\nOut: "
@@ -324,13 +325,16 @@ def required_processor_steps(config: MemoryVLAConfig) -> dict[str, list[str]]:
     }
 
 
-def check_saved_processors(config: MemoryVLAConfig, resolve: Callable[[str], Path | None]) -> None:
+def check_saved_processors(
+    config: MemoryVLAConfig, resolve: Callable[[str], Path | None], require_action_stats: bool = True
+) -> None:
     """Checks the saved pipelines of a checkpoint against ``config`` before anything runs on them.
 
     ``resolve(filename)`` gives the local path of a checkpoint file, or None when the checkpoint has no
     such file (a policy saved without processors is not checked). Raises naming the file and the missing
-    step, the camera or image size that disagrees with the config, or the action statistics missing from
-    a (un)normaliser's state.
+    step, the camera or image size that disagrees with the config, or (with ``require_action_stats``:
+    not when training replaces the statistics with a dataset's) the action statistics missing from a
+    (un)normaliser's state.
     """
     from safetensors import safe_open
 
@@ -363,7 +367,10 @@ def check_saved_processors(config: MemoryVLAConfig, resolve: Callable[[str], Pat
                 if state_path is not None:
                     with safe_open(state_path, "pt") as f:
                         state_names = set(f.keys())
-            if registry in (NormalizerProcessorStep._registry_name, UnnormalizerProcessorStep._registry_name):
+            if require_action_stats and registry in (
+                NormalizerProcessorStep._registry_name,
+                UnnormalizerProcessorStep._registry_name,
+            ):
                 absent = [
                     f"{ACTION}.{stat}" for stat in action_stats if f"{ACTION}.{stat}" not in state_names
                 ]
@@ -378,6 +385,23 @@ def check_saved_processors(config: MemoryVLAConfig, resolve: Callable[[str], Pat
                 and "tokenizer_json" not in state_names
             ):
                 raise ValueError(f"{path}: the prompt tokenizer step has no saved tokenizer in its state.")
+
+
+def saved_prompt_tokenizer(checkpoint: str, max_length: int) -> MemoryVLAPromptTokenizerStep:
+    """The prompt tokenizer stored in a MemoryVLA checkpoint's preprocessor (folder or hub id): a
+    converted VLM brings the tokenizer it was trained with."""
+    from safetensors.torch import load_file
+
+    spec_file = checkpoint_file(checkpoint, f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json")
+    steps = json.loads(Path(spec_file).read_text())["steps"] if spec_file else []
+    name = MemoryVLAPromptTokenizerStep._registry_name
+    step = next((s for s in steps if s.get("registry_name") == name and "state_file" in s), None)
+    state_file = checkpoint_file(checkpoint, step["state_file"]) if step else None
+    if state_file is None:
+        raise FileNotFoundError(f"{checkpoint!r} has no saved {name!r} step to take the tokenizer from.")
+    tokenizer = MemoryVLAPromptTokenizerStep(max_length=max_length)
+    tokenizer.load_state_dict(load_file(state_file))
+    return tokenizer
 
 
 def make_memoryvla_pre_post_processors(
@@ -409,7 +433,9 @@ def make_memoryvla_pre_post_processors(
     if gripper is not None and not config.normalize_gripper and norm_stats and ACTION in norm_stats:
         norm_stats = _without_gripper_normalisation(norm_stats, gripper)
     steps = make_default_policy_processor_steps(config, norm_stats)
-    if config.tokenizer_name_or_path is None:
+    if config.pretrained_vlm is not None:
+        tokenizer = saved_prompt_tokenizer(config.pretrained_vlm, config.tokenizer_max_length)
+    elif config.tokenizer_name_or_path is None:
         tokenizer = MemoryVLAPromptTokenizerStep(
             tokenizer=build_byte_level_tokenizer(), max_length=config.tokenizer_max_length
         )

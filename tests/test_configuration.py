@@ -149,5 +149,12 @@ def test_shipped_train_configs_parse(name):
     assert config.policy.push_to_hub is False
     if name == "bridge":
         assert config.policy.action_ensemble and config.policy.memory_stride == 1
+        # The paper starts Bridge from CogACT-Large (VLM and DiT), LIBERO from OpenVLA-7B.
+        assert (
+            config.policy.pretrained_vlm
+            == config.policy.pretrained_action_expert
+            == "checkpoints/cogact-large"
+        )
     if name == "libero":
         assert config.policy.preset == "paper" and config.policy.gripper_index == 6
+        assert config.policy.pretrained_vlm == "checkpoints/openvla-7b-prismatic"
