@@ -11,6 +11,7 @@ from transformers import AutoConfig, LlamaForCausalLM
 
 from lerobot_policy_memoryvla.configuration_memoryvla import PRESETS
 from lerobot_policy_memoryvla.convert import PUBLISHED_KINDS
+from lerobot_policy_memoryvla.convert import main as convert_main
 
 ROOT = Path(__file__).parents[1]
 OFFICIAL = json.loads((ROOT.parent / "shared" / "data" / "official_checkpoint_keys.json").read_text())
@@ -112,3 +113,9 @@ STATS = {
         }
     }
 }
+
+
+def convert_cli(kind: str, source: Path, output: Path, *extra: str) -> int:
+    """``python -m lerobot_policy_memoryvla.convert`` for the tiny preset and the helpers' camera."""
+    args = [kind, str(source), str(output), "--preset", "tiny", "--camera-key", "observation.image"]
+    return convert_main([*args, "--image-size", "64", "--n-action-steps", "4", *extra])

@@ -24,6 +24,7 @@ from synthetic import (
     KINDS,
     STATS,
     TINY,
+    convert_cli,
     official_shapes,
     pattern,
     save_run,
@@ -39,7 +40,6 @@ from lerobot_policy_memoryvla.convert import (
     account,
     expected_shapes,
     infer_config,
-    main,
 )
 from lerobot_policy_memoryvla.memory import MemoryBank
 
@@ -79,25 +79,6 @@ def test_synthetic_checkpoints_use_the_official_names():
     for kind in KINDS:
         synthetic = {pattern(k) for k in synthetic_checkpoint(kind)}
         assert synthetic == {pattern(k) for k in official_shapes(kind)}, kind
-
-
-def convert_cli(kind: str, source: Path, output: Path, *extra: str) -> int:
-    return main(
-        [
-            kind,
-            str(source),
-            str(output),
-            "--preset",
-            "tiny",
-            "--camera-key",
-            IMAGE_KEY,
-            "--image-size",
-            "64",
-            "--n-action-steps",
-            "4",
-            *extra,
-        ]
-    )
 
 
 @pytest.fixture(scope="module")

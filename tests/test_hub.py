@@ -13,11 +13,10 @@ import torch
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.factory import make_pre_post_processors
-from synthetic import STATS, save_run, synthetic_checkpoint
+from synthetic import STATS, convert_cli, save_run, synthetic_checkpoint
 
-from helpers import IMAGE_KEY, make_config, make_policy, noise_for, observation_batch, processors
+from helpers import make_config, make_policy, noise_for, observation_batch, processors
 from lerobot_policy_memoryvla import MemoryVLAPolicy
-from lerobot_policy_memoryvla.convert import main as convert_main
 
 REPO = "someone/memoryvla-tiny"
 
@@ -135,18 +134,7 @@ def test_a_pushed_checkpoint_loads_back_from_the_hub_cache(tmp_path, fake_hub, m
 def converted_cogact(tmp_path_factory):
     root = tmp_path_factory.mktemp("cogact")
     save_run(root / "run", synthetic_checkpoint("CogACT (DiT-L)", seed=4), STATS)
-    args = [
-        "cogact",
-        str(root / "run"),
-        str(root / "out"),
-        "--preset",
-        "tiny",
-        "--camera-key",
-        IMAGE_KEY,
-        "--image-size",
-        "64",
-    ]
-    assert convert_main(args) == 0
+    assert convert_cli("cogact", root / "run", root / "out") == 0
     return root / "out"
 
 
