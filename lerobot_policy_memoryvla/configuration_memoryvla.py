@@ -246,6 +246,10 @@ class MemoryVLAConfig(PreTrainedConfig):
         gripper_index: index of the gripper in the action vector (6 for 7-DoF arms), or None. When set the
             gripper is left unnormalised (unless `normalize_gripper`) and, with `binarize_gripper`,
             snapped on output to the nearer end of its dataset range.
+        gripper_env_values: the values sent to the env for a gripper at the low / high end of the dataset
+            range; None = those ends themselves. Data in the RLDS convention (0 closed, 1 open: the authors'
+            checkpoints, OpenVLA's LIBERO data) evaluated in LeRobot's LIBERO env (-1 open, +1 closed)
+            needs [1.0, -1.0].
 
     Optimisation (the paper: AdamW, lr 2e-5, no weight decay, clip 1.0, constant schedule)
         optimizer_lr / optimizer_betas / optimizer_eps / optimizer_weight_decay / optimizer_grad_clip_norm.
@@ -320,6 +324,7 @@ class MemoryVLAConfig(PreTrainedConfig):
     gripper_index: int | None = None
     normalize_gripper: bool = False
     binarize_gripper: bool = True
+    gripper_env_values: tuple[float, float] | None = None
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {

@@ -528,6 +528,15 @@ def main(argv: list[str] | None = None) -> int:
         "--gripper-index", type=int, default=6, help="gripper dimension of the action (-1: none)"
     )
     parser.add_argument("--n-action-steps", type=int, default=8, help="actions executed per model call")
+    parser.add_argument(
+        "--gripper-env-values",
+        type=float,
+        nargs=2,
+        metavar=("LOW", "HIGH"),
+        help="values sent to the env for a gripper at the low / high end of the dataset range; default for "
+        "memoryvla: 1 -1 (the authors' 0 closed / 1 open -> LeRobot's LIBERO env, +1 closes, -1 opens); "
+        "cogact/openvla: the dataset's own values (their processors are replaced by fine-tuning)",
+    )
     parser.add_argument("--dataset-key", help="which dataset of dataset_statistics.json normalises actions")
     parser.add_argument("--tokenizer", help="tokenizer folder or hub id (default: the preset's)")
     parser.add_argument("--memory-length", type=int, help="bank capacity L, when the run config lacks it")
@@ -539,6 +548,11 @@ def main(argv: list[str] | None = None) -> int:
         "image_key": args.camera_key,
         "gripper_index": None if args.gripper_index < 0 else args.gripper_index,
         "n_action_steps": args.n_action_steps,
+        "gripper_env_values": (
+            tuple(args.gripper_env_values)
+            if args.gripper_env_values is not None
+            else (1.0, -1.0) if args.source_type == "memoryvla" else None
+        ),
         "converted_from": f"{args.source_type}:{args.source}",
     }
     if args.tokenizer:

@@ -243,22 +243,29 @@ class MemoryVLAClipActionStep(_PolicyActionStep):
 @dataclass
 @ProcessorStepRegistry.register(name="memoryvla_binarize_gripper")
 class MemoryVLABinarizeGripperStep(_PolicyActionStep):
-    """Snaps action[..., index] to ``low`` or ``high`` (the dataset's open/closed values), at their midpoint."""
+    """Snaps action[..., index] to ``low`` or ``high`` (the dataset's open/closed values), at their midpoint,
+    and emits ``outputs`` = (value for low, value for high) when the env uses another convention."""
 
     index: int = 6
     low: float = 0.0
     high: float = 1.0
+    outputs: list[float] | None = None
+
+    def __post_init__(self):
+        if self.outputs is not None and len(self.outputs) != 2:
+            raise ValueError(f"`outputs` must be [value for low, value for high], got {self.outputs}.")
 
     def transform(self, action: Tensor) -> Tensor:
         if action.shape[-1] <= self.index:
             raise ValueError(f"Gripper index {self.index} is outside actions of size {action.shape[-1]}.")
+        low_out, high_out = self.outputs if self.outputs is not None else (self.low, self.high)
         action = action.clone()
         gripper = action[..., self.index]
-        action[..., self.index] = torch.where(gripper >= (self.low + self.high) / 2, self.high, self.low)
+        action[..., self.index] = torch.where(gripper >= (self.low + self.high) / 2, high_out, low_out)
         return action
 
     def get_config(self) -> dict[str, Any]:
-        return {"index": self.index, "low": self.low, "high": self.high}
+        return {"index": self.index, "low": self.low, "high": self.high, "outputs": self.outputs}
 
 
 def _gripper_range(stats: dict | None, index: int) -> tuple[float, float]:
@@ -455,6 +462,7 @@ def make_memoryvla_pre_post_processors(
     output_steps: list[ProcessorStep] = [MemoryVLAClipActionStep(), steps.unnormalize]
     if gripper is not None and config.binarize_gripper:
         low, high = _gripper_range(dataset_stats, gripper)
-        output_steps.append(MemoryVLABinarizeGripperStep(index=gripper, low=low, high=high))
+        outputs = None if config.gripper_env_values is None else list(config.gripper_env_values)
+        output_steps.append(MemoryVLABinarizeGripperStep(index=gripper, low=low, high=high, outputs=outputs))
     output_steps.append(steps.to_cpu)
     return make_policy_processor_pipelines(input_steps, output_steps)

@@ -6,6 +6,9 @@ tokenizer is the built-in byte-level one, and datasets are written to tmp direct
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -178,3 +181,33 @@ def episode(policy, steps, batch_size=2, seed=0):
     return [
         prepared(policy, observation_batch(policy.config, batch_size, seed=seed + t)) for t in range(steps)
     ]
+
+
+# The LeRobot CLIs -----------------------------------------------------------------------------------------
+
+BIN = Path(sys.executable).parent
+TINY_TRAIN = [
+    "--policy.type=memoryvla",
+    "--policy.preset=tiny",
+    "--policy.device=cpu",
+    "--policy.memory_window=3",
+    "--policy.n_action_steps=4",
+    "--policy.chunk_size=8",
+    "--batch_size=2",
+    "--num_workers=0",
+    "--log_freq=1",
+    "--wandb.enable=false",
+]
+
+
+def run(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
+    result = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
+    assert result.returncode == 0, (
+        f"{' '.join(args)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+    )
+    return result
+
+
+def checkpoint(output_dir: Path, step: str = "last") -> Path:
+    return output_dir / "checkpoints" / step / "pretrained_model"

@@ -2,39 +2,12 @@
 
 import importlib.metadata
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.processor import ProcessorStepRegistry
 
-from helpers import write_dataset
-
-BIN = Path(sys.executable).parent
-TINY_TRAIN = [
-    "--policy.type=memoryvla",
-    "--policy.preset=tiny",
-    "--policy.device=cpu",
-    "--policy.memory_window=3",
-    "--policy.n_action_steps=4",
-    "--policy.chunk_size=8",
-    "--batch_size=2",
-    "--num_workers=0",
-    "--log_freq=1",
-    "--wandb.enable=false",
-]
-
-
-def run(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
-    result = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
-    assert result.returncode == 0, (
-        f"{' '.join(args)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
-    )
-    return result
+from helpers import BIN, TINY_TRAIN, checkpoint, run, write_dataset
 
 
 def test_import_registers_the_policy_and_processor_steps():
@@ -60,10 +33,6 @@ def test_lerobot_train_help_lists_memoryvla_fields():
     out = run(str(BIN / "lerobot-train"), "--policy.type=memoryvla", "--help").stdout
     for field in ("memory_length", "memory_type", "memory_consolidation", "preset", "cfg_scale"):
         assert f"--policy.{field}" in out
-
-
-def checkpoint(output_dir: Path, step: str = "last") -> Path:
-    return output_dir / "checkpoints" / step / "pretrained_model"
 
 
 @pytest.mark.slow

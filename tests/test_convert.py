@@ -260,7 +260,8 @@ def test_converted_checkpoint_runs_through_the_lerobot_pipelines(converted_memor
     with torch.inference_mode():
         action = post(policy.select_action(pre(observation_batch(policy.config, 2))))
     assert action.shape == (2, 7) and torch.isfinite(action).all()
-    assert set(action[:, 6].tolist()) <= {0.0, 1.0}  # the gripper is binarised to the dataset's range
+    # The authors' gripper (0 closed, 1 open) goes to LeRobot's LIBERO env as +1 closed, -1 open.
+    assert set(action[:, 6].tolist()) <= {1.0, -1.0}
     stats = json.loads((output / "policy_postprocessor.json").read_text())
     assert [s["registry_name"] for s in stats["steps"]][-2] == "memoryvla_binarize_gripper"
 

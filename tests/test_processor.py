@@ -184,3 +184,16 @@ def test_checked_steps_are_steps_the_factory_builds(gripper_index):
         built = [type(step)._registry_name for step in pipeline.steps]
         assert set(required[pipeline.name]) <= set(built), (pipeline.name, built)
     assert ("memoryvla_binarize_gripper" in required["policy_postprocessor"]) == (gripper_index is not None)
+
+
+def test_binarized_gripper_can_be_sent_in_the_envs_convention():
+    # RLDS-style data (0 closed, 1 open) for LeRobot's LIBERO env (+1 closes, -1 opens).
+    step = MemoryVLABinarizeGripperStep(index=1, low=0.0, high=1.0, outputs=[1.0, -1.0])
+    out = step.transform(torch.tensor([[0.3, 0.2], [0.3, 0.8]]))
+    assert out[:, 1].tolist() == [1.0, -1.0] and torch.equal(out[:, 0], torch.tensor([0.3, 0.3]))
+    config = make_config(gripper_index=6, gripper_env_values=(1.0, -1.0))
+    _, post = processors(config)
+    binarize = next(s for s in post.steps if isinstance(s, MemoryVLABinarizeGripperStep))
+    assert binarize.outputs == [1.0, -1.0]
+    with pytest.raises(ValueError, match="outputs"):
+        MemoryVLABinarizeGripperStep(outputs=[1.0])
