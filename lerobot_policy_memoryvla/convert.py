@@ -551,7 +551,9 @@ def main(argv: list[str] | None = None) -> int:
         "gripper_env_values": (
             tuple(args.gripper_env_values)
             if args.gripper_env_values is not None
-            else (1.0, -1.0) if args.source_type == "memoryvla" else None
+            else (1.0, -1.0)
+            if args.source_type == "memoryvla"
+            else None
         ),
         "converted_from": f"{args.source_type}:{args.source}",
     }

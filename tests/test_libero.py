@@ -23,7 +23,14 @@ def libero_checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("libero")
     write_dataset(root / "data", "libero", episodes=2, length=10)
     common = ["--dataset.repo_id=local/libero", f"--dataset.root={root / 'data'}", "--policy.gripper_index=6"]
-    run(str(BIN / "lerobot-train"), *TINY_TRAIN, *common, "--steps=2", "--save_freq=2", f"--output_dir={root / 'train'}")
+    run(
+        str(BIN / "lerobot-train"),
+        *TINY_TRAIN,
+        *common,
+        "--steps=2",
+        "--save_freq=2",
+        f"--output_dir={root / 'train'}",
+    )
     return checkpoint(root / "train")
 
 
@@ -70,7 +77,9 @@ def test_lerobot_eval_in_libero_sees_one_correctly_oriented_frame_of_the_expecte
     raw = torch.from_numpy(raw_frames[0]).permute(2, 0, 1)[None].float() / 255  # [1, 3, 256, 256]
 
     def resized(image):
-        return TF.resize(image, [size, size], interpolation=InterpolationMode.BICUBIC, antialias=True).clamp(0, 1)
+        return TF.resize(image, [size, size], interpolation=InterpolationMode.BICUBIC, antialias=True).clamp(
+            0, 1
+        )
 
     flipped_once = resized(torch.flip(raw, dims=[2, 3]))
     torch.testing.assert_close(first, flipped_once, atol=1e-5, rtol=0)
