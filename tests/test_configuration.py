@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from lerobot.configs.policies import PreTrainedConfig
@@ -137,24 +138,60 @@ def test_no_memory_summary_has_no_memory_parameters():
     assert counts["cognitive_memory"] == counts["perceptual_memory"] == 0
 
 
-@pytest.mark.parametrize("name", ["libero", "bridge", "memory_suite_tiny"])
-def test_shipped_train_configs_parse(name):
-    from pathlib import Path
+# The datasets the shipped configs name, as published (cameras, sizes, fps) and the control rate of the env
+# they are evaluated in. IPEC's LIBERO conversions keep OpenVLA's no-noops RLDS data: 20 fps, the
+# agentview camera as observation.images.image, state 8, action 7 with the RLDS gripper (0 closed, 1 open).
+DATASETS = {
+    "IPEC-COMMUNITY/libero_spatial_no_noops_1.0.0_lerobot": {
+        "camera": "observation.images.image",
+        "action": 7,
+        "fps": 20,
+    },
+    "IPEC-COMMUNITY/libero_object_no_noops_1.0.0_lerobot": {
+        "camera": "observation.images.image",
+        "action": 7,
+        "fps": 20,
+    },
+    "IPEC-COMMUNITY/libero_goal_no_noops_1.0.0_lerobot": {
+        "camera": "observation.images.image",
+        "action": 7,
+        "fps": 20,
+    },
+    "local/libero_10_90_no_noops": {"camera": "observation.images.image", "action": 7, "fps": 20},
+    "IPEC-COMMUNITY/bridge_orig_lerobot": {"camera": "observation.images.image_0", "action": 7, "fps": 5},
+    "local/memory_suite_shellgame": {"camera": "observation.image", "action": 7, "fps": 10},
+}
+ENV_CONTROL_HZ = {"libero": 20, "bridge": 5, "memory_suite": 10}  # LeRobot's LIBERO env, WidowX, the suite
+PAPER_RECIPES = {"libero_spatial": 20_000, "libero_object": 20_000, "libero_goal": 20_000, "libero_10_90": 40_000,
+                 "bridge": 50_000}  # fmt: skip
 
+
+@pytest.mark.parametrize(
+    "path", sorted((Path(__file__).parents[1] / "configs").glob("*.json")), ids=lambda p: p.stem
+)
+def test_shipped_train_configs_parse_and_fit_their_dataset(path):
     from lerobot.configs.train import TrainPipelineConfig
 
-    path = Path(__file__).parents[1] / "configs" / f"{name}.json"
     config = TrainPipelineConfig.from_pretrained(path, cli_args=["--policy.device=cpu"])
-    assert isinstance(config.policy, MemoryVLAConfig)
-    assert config.policy.push_to_hub is False
-    if name == "bridge":
-        assert config.policy.action_ensemble and config.policy.memory_stride == 1
-        # The paper starts Bridge from CogACT-Large (VLM and DiT), LIBERO from OpenVLA-7B.
-        assert (
-            config.policy.pretrained_vlm
-            == config.policy.pretrained_action_expert
-            == "checkpoints/cogact-large"
-        )
-    if name == "libero":
-        assert config.policy.preset == "paper" and config.policy.gripper_index == 6
-        assert config.policy.pretrained_vlm == "checkpoints/openvla-7b-prismatic"
+    policy = config.policy
+    assert isinstance(policy, MemoryVLAConfig) and policy.push_to_hub is False
+    dataset = DATASETS[config.dataset.repo_id]
+    assert policy.image_key == dataset["camera"]
+    assert policy.gripper_index is None or policy.gripper_index < dataset["action"]
+    # One memory entry = one model call at inference, counted in dataset frames.
+    env = next(name for name in ENV_CONTROL_HZ if path.stem.startswith(name))
+    env_steps_per_call = 1 if policy.action_ensemble else policy.n_action_steps
+    assert policy.memory_stride == env_steps_per_call * dataset["fps"] / ENV_CONTROL_HZ[env]
+    if path.stem in PAPER_RECIPES:  # the paper's hyperparameters
+        assert config.steps == PAPER_RECIPES[path.stem] and policy.preset == "paper"
+        assert config.batch_size * policy.memory_window * 8 == 256  # global batch on 8 GPUs, in frames
+        assert (policy.optimizer_lr, policy.memory_length, policy.chunk_size) == (2e-5, 16, 16)
+        assert (policy.num_inference_steps, policy.cfg_scale) == (10, 1.5)
+        # The paper's starting points: OpenVLA-7B for LIBERO, CogACT-Large (VLM and DiT) for Bridge.
+        expected = "checkpoints/cogact-large" if env == "bridge" else "checkpoints/openvla-7b-prismatic"
+        assert policy.pretrained_vlm == expected
+        assert policy.pretrained_action_expert == (expected if env == "bridge" else None)
+    if env == "libero":  # the no-noops data keeps the RLDS gripper; LeRobot's env opens at -1
+        assert policy.gripper_env_values == (1.0, -1.0) and not policy.action_ensemble
+    if env == "bridge":
+        assert policy.action_ensemble and (policy.ensemble_horizon, policy.ensemble_alpha) == (7, 0.1)
