@@ -12,7 +12,16 @@ export TOKENIZERS_PARALLELISM := false
 export SVT_LOG := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: setup libero demo test lint summary golden clean
+.PHONY: setup libero demo test lint summary golden performance clean
+
+FFMPEG_LIBS := libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4
+EGL_LIBS := libegl1 libegl-mesa0 libgl1-mesa-dri
+# $(call apt_install,PACKAGES): Debian packages, as root, updating the package lists once if needed.
+define apt_install
+(command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && \
+ (apt-get install -y -qq --no-install-recommends $(1) >/dev/null 2>&1 || \
+  (apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq --no-install-recommends $(1) >/dev/null 2>&1)))
+endef
 
 setup: $(STAMP)
 
@@ -22,6 +31,10 @@ $(STAMP): pyproject.toml
 	  if "$$c" -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1; then py=$$c; break; fi; \
 	done; \
 	if [ -z "$$py" ]; then echo "Python 3.12 not found: install it (e.g. 'pyenv install 3.12') and retry." >&2; exit 1; fi; \
+	if ! ldconfig -p | grep -q libavcodec.so; then \
+	  echo "Installing FFmpeg's shared libraries (torchcodec decodes videos with them)"; \
+	  $(call apt_install,$(FFMPEG_LIBS)) || echo "FFmpeg's libraries are not installed: LeRobot decodes with PyAV"; \
+	fi; \
 	echo "Creating $(VENV) with $$py"; \
 	"$$py" -m venv $(VENV) && \
 	$(VENV)/bin/pip install --quiet --upgrade pip && \
@@ -34,12 +47,9 @@ libero: $(LIBERO_STAMP)
 
 $(LIBERO_STAMP): $(STAMP)
 	@if ! ldconfig -p | grep -q 'libEGL.so.1 '; then \
-	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
-	    echo "Installing EGL and Mesa (apt-get)"; \
-	    (apt-get install -y -qq --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null 2>&1 || \
-	     (apt-get update -qq && apt-get install -y -qq --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null)) || \
-	      { echo "Could not install libegl1/libegl-mesa0/libgl1-mesa-dri with apt-get." >&2; exit 1; }; \
-	  else echo "LIBERO renders with EGL: install libegl1, libegl-mesa0 and libgl1-mesa-dri, then retry." >&2; exit 1; fi; \
+	  echo "Installing EGL and Mesa"; \
+	  $(call apt_install,$(EGL_LIBS)) || \
+	    { echo "LIBERO renders with EGL: install $(EGL_LIBS) (apt-get, as root), then retry." >&2; exit 1; }; \
 	fi
 	$(VENV)/bin/pip install --quiet -e '.[dev,libero]'
 	$(VENV)/bin/python -m lerobot_policy_memoryvla.libero_setup --smoke
@@ -59,6 +69,13 @@ lint: $(STAMP)
 golden: $(STAMP)
 	@if [ -z "$(REASON)" ]; then echo 'Say why the outputs change: make golden REASON="..."' >&2; exit 1; fi
 	$(VENV)/bin/python tests/golden.py --reason "$(REASON)"
+
+# The performance benchmarks (README "Performance"): tables on stdout, JSON under benchmarks/results/.
+performance: $(STAMP)
+	$(VENV)/bin/python benchmarks/memory_overhead.py
+	$(VENV)/bin/python benchmarks/episode_length.py
+	$(VENV)/bin/python benchmarks/batched_envs.py
+	$(VENV)/bin/python benchmarks/train_step.py
 
 summary: $(STAMP)
 	$(VENV)/bin/python -m lerobot_policy_memoryvla.summary --preset paper

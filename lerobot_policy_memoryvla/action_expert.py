@@ -279,16 +279,20 @@ class ActionExpert(nn.Module):
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> Tensor:
-        """DDIM (eta 0) from Gaussian noise to a normalised chunk [B, T, A].
+        """DDIM (eta 0) from Gaussian noise to a normalised chunk [B, T, A] (fp32).
 
         With ``cfg_scale != 1`` the conditional and unconditional branches run as one doubled batch and
         eps = eps_u + s * (eps_c - eps_u); the perceptual tokens condition both branches.
         """
         B = p.shape[0]
-        x = noise
+        # The sampler's state stays fp32 under autocast: only the DiT runs in the autocast dtype.
+        x = noise.float() if noise is not None else None
         if x is None:
             x = torch.randn(
-                (B, self.chunk_size, self.action_dim), device=p.device, dtype=p.dtype, generator=generator
+                (B, self.chunk_size, self.action_dim),
+                device=p.device,
+                dtype=torch.float32,
+                generator=generator,
             )
         cognition, perception, drop = c[:, 0], p, None
         guided = cfg_scale != 1.0
@@ -298,7 +302,7 @@ class ActionExpert(nn.Module):
         self.sampler.set_timesteps(num_inference_steps, device=p.device)
         for t in self.sampler.timesteps:
             model_in = torch.cat([x, x]) if guided else x  # [B or 2B, T, A]
-            eps = self.net(model_in, t.expand(model_in.shape[0]), cognition, perception, drop)
+            eps = self.net(model_in, t.expand(model_in.shape[0]), cognition, perception, drop).float()
             if guided:
                 eps_c, eps_u = eps.chunk(2)
                 eps = eps_u + cfg_scale * (eps_c - eps_u)

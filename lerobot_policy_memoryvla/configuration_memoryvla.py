@@ -234,6 +234,8 @@ class MemoryVLAConfig(PreTrainedConfig):
         cfg_scale: classifier-free guidance scale at inference; 1 skips the unconditional branch.
 
     Inference
+        compile_model: `torch.compile` the memory streams and the DiT (in place, so checkpoints do not change);
+            the first calls pay the compilation. The VLM is left to the user (e.g. `policy.model.cognition.compile()`).
         action_ensemble: CogACT's adaptive ensemble: query the model every step and average the actions that
             the last `ensemble_horizon` chunks predicted for this step, weighted by
             softmax(ensemble_alpha * cosine similarity to the newest prediction).
@@ -315,6 +317,7 @@ class MemoryVLAConfig(PreTrainedConfig):
     cfg_scale: float = 1.5
 
     # Inference.
+    compile_model: bool = False
     action_ensemble: bool = False
     ensemble_horizon: int = 7
     ensemble_alpha: float = 0.1

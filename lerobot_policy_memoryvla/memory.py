@@ -282,13 +282,46 @@ class MemoryStream(nn.Module):
             lengths=lengths.clamp(max=L),
         )
 
+    def read(self, bank: MemoryBank, x: Tensor) -> Tensor:
+        """Retrieve and fuse: the working-memory tokens x [B, N, D] after reading the bank."""
+        return self.fuse(x, self.retrieve(bank, x), has_history=bank.lengths > 0)  # [B, N, D]
+
     def forward(
         self, bank: MemoryBank, x: Tensor, t: Tensor, write_mask: Tensor
     ) -> tuple[Tensor, MemoryBank]:
         """Read (before writing, so a frame never attends to itself), fuse, then write."""
-        fused = self.fuse(x, self.retrieve(bank, x), has_history=bank.lengths > 0)  # [B, N, D]
+        fused = self.read(bank, x)  # [B, N, D]
         new_bank = self.write(bank, fused if self.write_fused else x, t, write_mask)
         return fused, new_bank
+
+    def window_banks(self, x: Tensor, t: Tensor, valid: Tensor) -> MemoryBank | None:
+        """The bank each frame of B windows reads, all at once, when that is known without the scan:
+        raw writes, at most L frames (nothing is consolidated) and padding only before the first real frame.
+        Then frame k's bank holds exactly the raw tokens of the real frames before it, in order.
+
+        x: [B, W, N, D] tokens, t: [B, W] timesteps, valid: [B, W]. Returns a bank of B*W rows (frame k of
+        window b in row b*W + k), or None when the scan is needed.
+        """
+        B, W = valid.shape
+        if self.write_fused or self.capacity < W:
+            return None
+        # LeRobot pads only before the episode start; the meta device (FLOP counting) has no values to check.
+        if valid.device.type != "meta" and not bool((valid[:, 1:] >= valid[:, :-1]).all()):
+            return None
+        first = W - valid.long().sum(1)  # [B] index of the first real frame
+        slots = torch.arange(W, device=x.device)
+        source = (first[:, None] + slots[None]).clamp(max=W - 1)  # [B, W] frame held by each slot
+        entries = x.detach().gather(1, source[:, :, None, None].expand(-1, -1, *x.shape[2:]))  # [B, W, N, D]
+        times = t.gather(1, source)  # [B, W]
+        lengths = (slots[None] - first[:, None]).clamp(min=0)  # [B, W] real frames before frame k
+        return MemoryBank(
+            entries=entries[:, None]
+            .expand(-1, W, -1, -1, -1)
+            .flatten(0, 1)
+            .to(torch.float32),  # [B*W, W, N, D]
+            timesteps=times[:, None].expand(-1, W, -1).flatten(0, 1).float(),  # [B*W, W]
+            lengths=lengths.flatten(),  # [B*W]
+        )
 
 
 class PerceptualCognitiveMemory(nn.Module):
@@ -347,6 +380,24 @@ class PerceptualCognitiveMemory(nn.Module):
             return None if stream is None else stream.empty_bank(batch_size, device=device, dtype=dtype)
 
         return MemoryState(perceptual=bank(self.per_mem_bank), cognitive=bank(self.cog_mem_bank))
+
+    def read_windows(self, p: Tensor, c: Tensor, t: Tensor, valid: Tensor) -> tuple[Tensor, Tensor] | None:
+        """What every frame of B history windows reads, in one batched step instead of a scan over the W
+        frames, when the banks are known without it (see ``MemoryStream.window_banks``); None otherwise.
+
+        p: [B, W, N_p, d_p], c: [B, W, 1, d_c], t / valid: [B, W]. Returns p~, c~ of the same shapes.
+        """
+        B, W = valid.shape
+        out = []
+        for stream, x in ((self.per_mem_bank, p), (self.cog_mem_bank, c)):
+            if stream is None:
+                out.append(x)
+                continue
+            banks = stream.window_banks(x, t, valid)
+            if banks is None:
+                return None
+            out.append(stream.read(banks, x.flatten(0, 1)).unflatten(0, (B, W)))
+        return out[0], out[1]
 
     def forward(
         self, state: MemoryState, p: Tensor, c: Tensor, t: Tensor, write_mask: Tensor | None = None

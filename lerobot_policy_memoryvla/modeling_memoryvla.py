@@ -8,6 +8,7 @@ that inference uses.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from pathlib import Path
@@ -106,7 +107,9 @@ class MemoryVLA(nn.Module):
         """Diffusion loss of the supervised frames of B history windows of W frames.
 
         The bank starts empty and is built in temporal order; each frame reads the entries of the frames
-        before it (written detached), exactly as W successive inference calls would.
+        before it (written detached), exactly as W successive inference calls would. When no bank can
+        consolidate within the window (W <= L, raw writes) every frame's bank is known up front and all
+        frames read at once (``read_windows``); otherwise the inference memory step scans the frames.
 
         Args:
             p: [B, W, N_p, d_p] and c: [B, W, 1, d_c] working-memory tokens of every frame.
@@ -115,22 +118,34 @@ class MemoryVLA(nn.Module):
             supervised: the S window positions that get a loss.
             noise: optional ``noise``/``timesteps``/``drop`` draws for ``ActionExpert.loss`` ([R, B*S, ...]).
         Returns:
-            [B, S] loss per supervised frame.
+            [B, S] loss per supervised frame (0 for padded ones).
         """
         B, W = valid.shape
-        state = self.memory.empty_state(B, device=p.device, dtype=p.dtype)
-        fused_p, fused_c = [], []
-        for k in range(W):
-            p_k, c_k, state = self.memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
-            if k in supervised:
-                fused_p.append(p_k)
-                fused_c.append(c_k)
-        fused_p = torch.stack(fused_p, dim=1).flatten(0, 1)  # [B*S, N_p, d_p]
-        fused_c = torch.stack(fused_c, dim=1).flatten(0, 1)  # [B*S, 1, d_c]
+        fused = self.memory.read_windows(p, c, t, valid)  # all frames at once when no bank consolidates
+        if fused is not None:
+            fused_p, fused_c = fused[0][:, supervised].flatten(0, 1), fused[1][:, supervised].flatten(0, 1)
+        else:  # the scan: the memory step of inference, frame after frame
+            state = self.memory.empty_state(B, device=p.device)  # fp32 entries, as at inference
+            fused_p, fused_c = [], []
+            for k in range(W):
+                p_k, c_k, state = self.memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
+                if k in supervised:
+                    fused_p.append(p_k)
+                    fused_c.append(c_k)
+            fused_p = torch.stack(fused_p, dim=1).flatten(0, 1)  # [B*S, N_p, d_p]
+            fused_c = torch.stack(fused_c, dim=1).flatten(0, 1)  # [B*S, 1, d_c]
+        # The action expert sees real frames only; padded slots before the episode start get loss 0.
+        real = valid[:, supervised].flatten().nonzero().squeeze(1)  # [S'] of B*S
         loss = self.action_expert.loss(
-            fused_p, fused_c, chunks.flatten(0, 1), chunk_pad.flatten(0, 1), **noise
-        )
-        return loss.view(B, len(supervised))  # [B, S]
+            fused_p.index_select(0, real),
+            fused_c.index_select(0, real),
+            chunks.flatten(0, 1).index_select(0, real),
+            chunk_pad.flatten(0, 1).index_select(0, real),
+            **{name: draw.index_select(1, real) for name, draw in noise.items()},
+        )  # [S']
+        return (
+            loss.new_zeros(B * len(supervised)).index_copy(0, real, loss).view(B, len(supervised))
+        )  # [B, S]
 
 
 def augment_windows(images: Tensor) -> Tensor:
@@ -187,6 +202,14 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         self.model = MemoryVLA(config, load_pretrained_weights=load_pretrained_weights)
         if load_pretrained_weights:
             self._load_starting_points()
+        if config.compile_model:  # in place: parameter names and checkpoints stay the same
+            for module in (
+                self.model.action_expert.net,
+                self.model.memory.per_mem_bank,
+                self.model.memory.cog_mem_bank,
+            ):
+                if module is not None:
+                    module.compile(dynamic=True)
         self.register_buffer("_chunk_index", torch.tensor(chunk_index_table(config)), persistent=False)
         self._clear_state()
 
@@ -375,6 +398,13 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                 )
         return self.model.cognition(images, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK])
 
+    def _inference_autocast(self, device: torch.device):
+        """The config's autocast dtype on a GPU (bf16 for the paper and small presets), as in training;
+        nothing on the CPU, where bf16 matmuls are slower."""
+        if device.type != "cuda" or self.config.dtype == "float32":
+            return contextlib.nullcontext()
+        return torch.autocast("cuda", dtype=getattr(torch, self.config.dtype))
+
     @torch.no_grad()
     def _model_call(self, batch: dict[str, Tensor], rows: Tensor | None = None, noise: Tensor | None = None):
         """One model call for all rows, or for the rows ``rows`` only: a memory step and a sampled chunk.
@@ -384,17 +414,19 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         if rows is not None:
             keys = (self.config.camera_key, OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK)
             batch = {k: batch[k].index_select(0, rows) for k in keys}
-        p, c = self._encode(batch)
         memory = self._memory if rows is None else self._memory.select_rows(rows)
         calls = self._calls if rows is None else self._calls.index_select(0, rows)
-        p, c, memory = self.model.memory(memory, p, c, calls.float())
-        chunk = self.model.action_expert.sample(
-            p,
-            c,
-            num_inference_steps=self.config.num_inference_steps,
-            cfg_scale=self.config.cfg_scale,
-            noise=noise,
-        )  # [B or len(rows), T, A]
+        with self._inference_autocast(images.device):
+            p, c = self._encode(batch)
+            p, c, memory = self.model.memory(memory, p, c, calls.float())  # the bank stays fp32
+            chunk = self.model.action_expert.sample(
+                p,
+                c,
+                num_inference_steps=self.config.num_inference_steps,
+                cfg_scale=self.config.cfg_scale,
+                noise=noise,
+            )  # [B or len(rows), T, A], fp32
+
         if rows is None:
             self._memory, self._calls = memory, calls + 1
         else:
@@ -476,10 +508,16 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         valid = ~pad.to(images.device)  # [B, W]
         if self.training and self.config.augment_images:
             images = augment_windows(images)
-        tokens = repeat(batch[OBS_LANGUAGE_TOKENS], "b s -> (b w) s", w=W)
-        mask = repeat(batch[OBS_LANGUAGE_ATTENTION_MASK], "b s -> (b w) s", w=W)
-        p, c = self.model.cognition(images.flatten(0, 1), tokens, mask)  # [B*W, N_p, d_p], [B*W, 1, d_c]
-        p, c = p.unflatten(0, (B, W)), c.unflatten(0, (B, W))
+        # Only real frames go through the VLM. Padded slots (before the episode start) are neither written
+        # to the bank nor supervised, so their working-memory tokens are never read: they stay zero.
+        real = valid.flatten().nonzero().squeeze(1)  # [R] indices into B*W
+        tokens = repeat(batch[OBS_LANGUAGE_TOKENS], "b s -> (b w) s", w=W).index_select(0, real)  # [R, S]
+        mask = repeat(batch[OBS_LANGUAGE_ATTENTION_MASK], "b s -> (b w) s", w=W).index_select(0, real)
+        p_real, c_real = self.model.cognition(
+            images.flatten(0, 1).index_select(0, real), tokens, mask
+        )  # [R, N_p, d_p], [R, 1, d_c]
+        p = p_real.new_zeros((B * W, *p_real.shape[1:])).index_copy(0, real, p_real).unflatten(0, (B, W))
+        c = c_real.new_zeros((B * W, *c_real.shape[1:])).index_copy(0, real, c_real).unflatten(0, (B, W))
 
         if ACTION not in batch:
             raise KeyError(f"The training batch has no {ACTION!r}; it has {sorted(batch)}.")
@@ -494,7 +532,7 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         )  # [B, S]
         weight = valid[:, supervised].float()  # padding frames get no loss
         per_sample = (losses * weight).sum(1) / weight.sum(1).clamp(min=1)  # [B]
-        info = {"memory_frames": valid.float().sum(1).mean().item()}
+        info = {"memory_frames": valid.float().sum(1).mean().item(), "vlm_frames": real.numel()}
         if reduction == "none":
             return per_sample, info
         return per_sample.mean(), info

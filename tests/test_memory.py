@@ -235,3 +235,27 @@ def test_state_reset_detach_device_and_round_trip():
                 "perceptual.timesteps": state.perceptual.timesteps,
             }
         )
+
+
+@pytest.mark.parametrize(("window", "capacity", "write", "parallel"), [
+    (4, 4, "raw", True), (4, 6, "raw", True), (5, 4, "raw", False), (4, 4, "fused", False),
+])  # fmt: skip
+def test_windows_read_at_once_exactly_as_the_scan_would(window, capacity, write, parallel):
+    torch.manual_seed(0)
+    memory = PerceptualCognitiveMemory(D, N, 2 * D, capacity=capacity, write=write).eval()
+    B = 3
+    p, c = torch.randn(B, window, N, D), torch.randn(B, window, 1, 2 * D)
+    t = torch.arange(window, dtype=torch.float32).repeat(B, 1) + torch.tensor([[0.0], [3.0], [7.0]])
+    valid = torch.ones(B, window, dtype=torch.bool)
+    valid[1, :2] = False  # a window that starts before its episode
+    valid[2, :1] = False
+    state, scan_p, scan_c = memory.empty_state(B), [], []
+    for k in range(window):
+        p_k, c_k, state = memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
+        scan_p.append(p_k)
+        scan_c.append(c_k)
+    at_once = memory.read_windows(p, c, t, valid)
+    assert (at_once is not None) == parallel  # consolidation or fused writes need the scan
+    if parallel:
+        torch.testing.assert_close(at_once[0], torch.stack(scan_p, 1), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(at_once[1], torch.stack(scan_c, 1), atol=1e-5, rtol=1e-5)

@@ -252,7 +252,8 @@ def test_window_loss_equals_sequential_single_frame_steps():
         p_k, c_k, state = model.memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
         per_frame = {name: d.view(R, B, W, *d.shape[2:])[:, :, k] for name, d in draws.items()}
         step_loss = model.action_expert.loss(p_k, c_k, chunks[:, k], pad[:, k], **per_frame)
-        torch.testing.assert_close(window[:, k], step_loss, rtol=1e-5, atol=1e-6)
+        expected = torch.where(valid[:, k], step_loss, 0.0)  # padded slots are not supervised
+        torch.testing.assert_close(window[:, k], expected, rtol=1e-5, atol=1e-6)
     # And the policy's forward is the mean over valid frames of that window loss.
     loss, _ = policy.forward(batch, **draws)
     expected = ((window * valid).sum(1) / valid.sum(1)).mean()
@@ -268,6 +269,19 @@ def test_padded_frames_do_not_enter_the_bank_or_the_loss():
     torch.testing.assert_close(policy.forward(prepared(policy, raw), **draws)[0], loss)
     raw[IMAGE_KEY][:, 2] = torch.rand_like(raw[IMAGE_KEY][:, 2])
     assert not torch.allclose(policy.forward(prepared(policy, raw), **draws)[0], loss)
+
+
+def test_padded_slots_never_reach_the_vlm():
+    policy = make_policy(memory_window=4)
+    seen = []
+    forward = policy.model.cognition.forward
+    policy.model.cognition.forward = lambda images, *a: seen.append(images.shape[0]) or forward(images, *a)
+    batch = prepared(policy, training_batch(policy.config, batch_size=3, pad_frames=2))
+    batch[f"{IMAGE_KEY}_is_pad"][0] = False  # row 0: a full window; rows 1, 2: two padded slots each
+    loss, info = policy.forward(batch)
+    assert seen == [4 + 2 + 2] and info["vlm_frames"] == 8  # of 12 slots
+    loss.backward()  # gradients flow through the scattered tokens
+    assert policy.model.cognition.per_compr.reduce.weight.grad.abs().sum() > 0
 
 
 def test_window_timesteps_use_the_absolute_episode_position():

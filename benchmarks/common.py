@@ -1,0 +1,134 @@
+"""What the performance benchmarks share: the command line, building policies and inputs, timing with
+device synchronisation, and reporting (a markdown table on stdout and a JSON file with the machine)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_policy_memoryvla import MemoryVLAConfig, MemoryVLAPolicy
+
+os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder's banner, when a benchmark writes a video dataset
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+CAMERA = "observation.image"
+OUTPUT = Path(__file__).parent / "results"
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="autocast dtype")
+    p.add_argument(
+        "--json", type=Path, help="where to write the results (default benchmarks/results/<name>.json)"
+    )
+    return p
+
+
+def autocast(args) -> contextlib.AbstractContextManager:
+    if args.dtype == "float32":
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(args.device).type, dtype=getattr(torch, args.dtype))
+
+
+def config(preset: str = "tiny", device: str = "cpu", **overrides) -> MemoryVLAConfig:
+    cfg = MemoryVLAConfig(preset=preset, device=device, **overrides)
+    cfg.input_features = {CAMERA: PolicyFeature(FeatureType.VISUAL, (3, cfg.image_size, cfg.image_size))}
+    cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    return cfg
+
+
+def policy(preset: str = "tiny", device: str = "cpu", seed: int = 0, **overrides) -> MemoryVLAPolicy:
+    torch.manual_seed(seed)
+    built = MemoryVLAPolicy(config(preset, device, **overrides), load_pretrained_weights=False)
+    return built.to(device).eval()
+
+
+def without_memory(with_memory: MemoryVLAPolicy, **overrides) -> MemoryVLAPolicy:
+    """The same network and weights with memory_type=none (the memory modules left out)."""
+    none = policy(with_memory.config.preset, str(with_memory.config.device), memory_type="none", **overrides)
+    missing, unexpected = none.load_state_dict(with_memory.state_dict(), strict=False)
+    assert not missing and all(k.startswith("model.memory.") for k in unexpected)
+    return none
+
+
+def observation(
+    cfg: MemoryVLAConfig, rows: int, device: str, prompt_tokens: int = 24
+) -> dict[str, torch.Tensor]:
+    """A preprocessed observation: image in [0, 1] and a right-padded prompt."""
+    length = cfg.tokenizer_max_length
+    mask = torch.zeros(rows, length, dtype=torch.long, device=device)
+    mask[:, :prompt_tokens] = 1
+    vocab = int(cfg.llm_config["vocab_size"])
+    return {
+        CAMERA: torch.rand(rows, 3, cfg.image_size, cfg.image_size, device=device),
+        "observation.language.tokens": torch.randint(0, vocab, (rows, length), device=device),
+        "observation.language.attention_mask": mask,
+    }
+
+
+def sync(device: str) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def seconds(fn, repeats: int, device: str, warmup: int = 1) -> float:
+    """Mean wall time of ``fn()`` over ``repeats`` calls after ``warmup`` calls, device synchronised."""
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    sync(device)
+    return (time.perf_counter() - start) / repeats
+
+
+def rss_mib() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def machine(args) -> dict:
+    device = (
+        torch.cuda.get_device_name() if torch.device(args.device).type == "cuda" else platform.processor()
+    )
+    return {
+        "device": args.device,
+        "device_name": device or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "dtype": args.dtype,
+    }
+
+
+def report(name: str, args, rows: list[dict], **summary) -> None:
+    """Prints ``rows`` as a markdown table plus the summary, and writes both to JSON."""
+    print(f"\n{name} ({', '.join(f'{k} {v}' for k, v in machine(args).items())})")
+    if rows:
+        keys = list(rows[0])
+        print("| " + " | ".join(keys) + " |")
+        print("|" + "---|" * len(keys))
+        for row in rows:
+            print("| " + " | ".join(_fmt(row[k]) for k in keys) + " |")
+    for key, value in summary.items():
+        print(f"{key}: {_fmt(value)}")
+    path = args.json or OUTPUT / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"machine": machine(args), "rows": rows, **summary}, indent=2, default=str))
+    print(f"wrote {path}")
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)

@@ -1,0 +1,54 @@
+"""Runtime options users set at evaluation: torch.compile, DDIM steps and CFG scale on a loaded checkpoint,
+autocast with an fp32 bank and sampler."""
+
+import pytest
+import torch
+
+from helpers import episode, make_policy, noise_for, prepared, rollout, training_batch
+from lerobot_policy_memoryvla import MemoryVLAConfig, MemoryVLAPolicy
+
+
+@pytest.mark.slow
+def test_compiled_memory_and_action_expert_give_the_same_actions():
+    reference = make_policy(n_action_steps=2).eval()
+    frames = episode(reference, 4)
+    compiled = make_policy(n_action_steps=2, compile_model=True).eval()  # same seed, same weights
+    assert compiled.state_dict().keys() == reference.state_dict().keys()  # checkpoints do not change
+    torch.testing.assert_close(rollout(compiled, frames), rollout(reference, frames), atol=1e-5, rtol=1e-5)
+
+
+def test_ddim_steps_and_cfg_scale_are_set_at_evaluation(tmp_path):
+    policy = make_policy(num_inference_steps=3, cfg_scale=1.5)
+    policy.save_pretrained(tmp_path)
+    config = MemoryVLAConfig.from_pretrained(tmp_path)
+    config.num_inference_steps, config.cfg_scale = (
+        5,
+        1.0,
+    )  # --policy.num_inference_steps=5 --policy.cfg_scale=1
+    loaded = MemoryVLAPolicy.from_pretrained(tmp_path, config=config)
+    calls = []
+    forward = loaded.model.action_expert.net.forward
+    loaded.model.action_expert.net.forward = lambda x, *a, **k: (
+        calls.append(x.shape[0]) or forward(x, *a, **k)
+    )
+    frame = episode(loaded, 1, batch_size=2)[0]
+    with torch.inference_mode():
+        loaded.predict_action_chunk(frame, noise=noise_for(loaded, 2, 0))
+    assert calls == [2] * 5  # 5 DDIM steps, and CFG 1.0 skips the unconditional half of the batch
+
+
+def test_autocast_keeps_the_bank_and_the_sampler_in_fp32():
+    policy = make_policy(n_action_steps=1).eval()
+    frames = episode(policy, 3)
+    reference = rollout(policy, frames)
+    policy.reset()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        actions = rollout(policy, frames)
+        assert policy.memory_state.perceptual.entries.dtype == torch.float32
+        chunk = policy.predict_action_chunk(frames[0])
+    assert actions.dtype == chunk.dtype == torch.float32
+    torch.testing.assert_close(actions, reference, atol=0.1, rtol=0.1)  # bf16 DiT, same sampler
+    train = make_policy()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss, _ = train.forward(prepared(train, training_batch(train.config)))
+    assert torch.isfinite(loss)
