@@ -10,7 +10,6 @@ import math
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import timm
@@ -32,7 +31,7 @@ from synthetic import (
 )
 from transformers import AutoConfig, LlamaForCausalLM
 
-from helpers import IMAGE_KEY, observation_batch, processors
+from helpers import BIN, IMAGE_KEY, checkpoint, observation_batch, processors, run
 from lerobot_policy_memoryvla import MemoryVLAConfig, MemoryVLAPolicy
 from lerobot_policy_memoryvla.convert import (
     Checkpoint,
@@ -399,45 +398,32 @@ def test_lerobot_eval_and_lerobot_train_run_a_converted_checkpoint(converted_mem
     from lerobot_policy_memoryvla.memory_suite.record import record
 
     _, output = converted_memoryvla
-    bin_dir = Path(sys.executable).parent
-    evaluation = subprocess.run(
-        [
-            str(bin_dir / "lerobot-eval"),
-            f"--policy.path={output}",
-            "--policy.device=cpu",
-            "--env.type=memory_suite",
-            "--env.task=ShellGame",
-            "--env.image_size=64",
-            "--eval.n_episodes=1",
-            "--eval.batch_size=1",
-            "--eval.use_async_envs=false",
-            f"--output_dir={tmp_path / 'eval'}",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
+    run(
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={output}",
+        "--policy.device=cpu",
+        "--env.type=memory_suite",
+        "--env.task=ShellGame",
+        "--env.image_size=64",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        "--eval.use_async_envs=false",
+        f"--output_dir={tmp_path / 'eval'}",
     )
-    assert evaluation.returncode == 0, evaluation.stderr[-4000:]
     assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
     record("ShellGame", 2, tmp_path / "data", repo_id="local/data", image_size=64, progress=False)
-    training = subprocess.run(
-        [
-            str(bin_dir / "lerobot-train"),
-            f"--policy.path={output}",
-            "--policy.device=cpu",
-            "--policy.push_to_hub=false",
-            "--dataset.repo_id=local/data",
-            f"--dataset.root={tmp_path / 'data'}",
-            "--steps=2",
-            "--batch_size=2",
-            "--num_workers=0",
-            "--save_freq=2",
-            "--wandb.enable=false",
-            f"--output_dir={tmp_path / 'train'}",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
+    run(
+        str(BIN / "lerobot-train"),
+        f"--policy.path={output}",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--dataset.repo_id=local/data",
+        f"--dataset.root={tmp_path / 'data'}",
+        "--steps=2",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--save_freq=2",
+        "--wandb.enable=false",
+        f"--output_dir={tmp_path / 'train'}",
     )
-    assert training.returncode == 0, training.stderr[-4000:]
-    assert (tmp_path / "train" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+    assert (checkpoint(tmp_path / "train") / "model.safetensors").is_file()
