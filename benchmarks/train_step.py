@@ -75,7 +75,7 @@ def paper_flops_per_supervised_frame() -> tuple[float, float]:
     c = torch.randn(1, WINDOW, 1, cfg.cognitive_dim, requires_grad=True)
     t, valid = torch.arange(WINDOW, dtype=torch.float32)[None], torch.ones(1, WINDOW, dtype=torch.bool)
     with FlopCounterMode(display=False) as counter:
-        fused_p, fused_c = memory.read_windows(p, c, t, valid)
+        fused_p, fused_c = memory.read_windows(p, c, t, valid, list(range(WINDOW)))
         (fused_p.sum() + fused_c.sum()).backward()
     memory_per_frame = counter.get_total_flops() / WINDOW
     with FlopCounterMode(display=False) as counter:

@@ -294,13 +294,13 @@ class MemoryStream(nn.Module):
         new_bank = self.write(bank, fused if self.write_fused else x, t, write_mask)
         return fused, new_bank
 
-    def window_banks(self, x: Tensor, t: Tensor, valid: Tensor) -> MemoryBank | None:
-        """The bank each frame of B windows reads, all at once, when that is known without the scan:
-        raw writes, at most L frames (nothing is consolidated) and padding only before the first real frame.
-        Then frame k's bank holds exactly the raw tokens of the real frames before it, in order.
+    def window_banks(self, x: Tensor, t: Tensor, valid: Tensor, frames: list[int]) -> MemoryBank | None:
+        """The banks that the frames ``frames`` of B windows read, all at once, when they are known without
+        the scan: raw writes, at most L frames (nothing is consolidated) and padding only before the first
+        real frame. Then frame k's bank holds exactly the raw tokens of the real frames before it, in order.
 
-        x: [B, W, N, D] tokens, t: [B, W] timesteps, valid: [B, W]. Returns a bank of B*W rows (frame k of
-        window b in row b*W + k), or None when the scan is needed.
+        x: [B, W, N, D] tokens, t: [B, W] timesteps, valid: [B, W]. Returns a bank of B*S rows (frame
+        ``frames[s]`` of window b in row b*S + s), or None when the scan is needed.
         """
         B, W = valid.shape
         if self.write_fused or self.capacity < W:
@@ -308,19 +308,21 @@ class MemoryStream(nn.Module):
         # LeRobot pads only before the episode start; the meta device (FLOP counting) has no values to check.
         if valid.device.type != "meta" and not bool((valid[:, 1:] >= valid[:, :-1]).all()):
             return None
+        S = len(frames)
         first = W - valid.long().sum(1)  # [B] index of the first real frame
         slots = torch.arange(W, device=x.device)
         source = (first[:, None] + slots[None]).clamp(max=W - 1)  # [B, W] frame held by each slot
         entries = x.detach().gather(1, source[:, :, None, None].expand(-1, -1, *x.shape[2:]))  # [B, W, N, D]
         times = t.gather(1, source)  # [B, W]
-        lengths = (slots[None] - first[:, None]).clamp(min=0)  # [B, W] real frames before frame k
+        reader = torch.tensor(frames, device=x.device)  # [S]
+        lengths = (reader[None] - first[:, None]).clamp(min=0)  # [B, S] real frames before each reader
         return MemoryBank(
             entries=entries[:, None]
-            .expand(-1, W, -1, -1, -1)
+            .expand(-1, S, -1, -1, -1)
             .flatten(0, 1)
-            .to(torch.float32),  # [B*W, W, N, D]
-            timesteps=times[:, None].expand(-1, W, -1).flatten(0, 1).float(),  # [B*W, W]
-            lengths=lengths.flatten(),  # [B*W]
+            .to(torch.float32),  # [B*S, W, N, D]
+            timesteps=times[:, None].expand(-1, S, -1).flatten(0, 1).float(),  # [B*S, W]
+            lengths=lengths.flatten(),  # [B*S]
         )
 
 
@@ -381,22 +383,25 @@ class PerceptualCognitiveMemory(nn.Module):
 
         return MemoryState(perceptual=bank(self.per_mem_bank), cognitive=bank(self.cog_mem_bank))
 
-    def read_windows(self, p: Tensor, c: Tensor, t: Tensor, valid: Tensor) -> tuple[Tensor, Tensor] | None:
-        """What every frame of B history windows reads, in one batched step instead of a scan over the W
-        frames, when the banks are known without it (see ``MemoryStream.window_banks``); None otherwise.
+    def read_windows(
+        self, p: Tensor, c: Tensor, t: Tensor, valid: Tensor, frames: list[int]
+    ) -> tuple[Tensor, Tensor] | None:
+        """What the frames ``frames`` of B history windows read, in one batched step instead of a scan over
+        the W frames, when the banks are known without it (see ``MemoryStream.window_banks``); else None.
 
-        p: [B, W, N_p, d_p], c: [B, W, 1, d_c], t / valid: [B, W]. Returns p~, c~ of the same shapes.
+        p: [B, W, N_p, d_p], c: [B, W, 1, d_c], t / valid: [B, W]. Returns p~ [B, S, N_p, d_p], c~ [B, S, 1, d_c].
         """
-        B, W = valid.shape
+        B, S = valid.shape[0], len(frames)
         out = []
         for stream, x in ((self.per_mem_bank, p), (self.cog_mem_bank, c)):
+            readers = x[:, frames]  # [B, S, N, D]
             if stream is None:
-                out.append(x)
+                out.append(readers)
                 continue
-            banks = stream.window_banks(x, t, valid)
+            banks = stream.window_banks(x, t, valid, frames)
             if banks is None:
                 return None
-            out.append(stream.read(banks, x.flatten(0, 1)).unflatten(0, (B, W)))
+            out.append(stream.read(banks, readers.flatten(0, 1)).unflatten(0, (B, S)))
         return out[0], out[1]
 
     def forward(

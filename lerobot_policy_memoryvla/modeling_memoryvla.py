@@ -52,13 +52,15 @@ def _check_weights_file(path: Path, config: MemoryVLAConfig) -> None:
     the config's action size (a mismatch otherwise surfaces as a list of size errors of the load)."""
     try:
         with safe_open(path, "pt") as f:
-            shapes = {name: f.get_slice(name).get_shape() for name in f.keys()}  # noqa: SIM118 (safe_open is not iterable)
+            names = set(f.keys())
+            action_in = (
+                f.get_slice(_ACTION_INPUT_WEIGHT).get_shape() if _ACTION_INPUT_WEIGHT in names else None
+            )
     except Exception as error:  # safetensors raises its own error type for every kind of damage
         raise ValueError(
             f"{path} ({path.stat().st_size} bytes) is not a readable safetensors file, truncated or corrupt "
             f"({error}); copy or download it again."
         ) from error
-    action_in = shapes.get(_ACTION_INPUT_WEIGHT)
     if action_in is None:
         raise KeyError(f"{path} has no {_ACTION_INPUT_WEIGHT!r}: it is not a MemoryVLA policy's weights.")
     if action_in[1] != config.action_dim:
@@ -108,8 +110,8 @@ class MemoryVLA(nn.Module):
 
         The bank starts empty and is built in temporal order; each frame reads the entries of the frames
         before it (written detached), exactly as W successive inference calls would. When no bank can
-        consolidate within the window (W <= L, raw writes) every frame's bank is known up front and all
-        frames read at once (``read_windows``); otherwise the inference memory step scans the frames.
+        consolidate within the window (W <= L, raw writes) every frame's bank is known up front and the
+        supervised frames read at once (``read_windows``); otherwise the inference memory step scans the frames.
 
         Args:
             p: [B, W, N_p, d_p] and c: [B, W, 1, d_c] working-memory tokens of every frame.
@@ -121,9 +123,9 @@ class MemoryVLA(nn.Module):
             [B, S] loss per supervised frame (0 for padded ones).
         """
         B, W = valid.shape
-        fused = self.memory.read_windows(p, c, t, valid)  # all frames at once when no bank consolidates
+        fused = self.memory.read_windows(p, c, t, valid, supervised)  # at once when no bank consolidates
         if fused is not None:
-            fused_p, fused_c = fused[0][:, supervised].flatten(0, 1), fused[1][:, supervised].flatten(0, 1)
+            fused_p, fused_c = fused[0].flatten(0, 1), fused[1].flatten(0, 1)  # [B*S, ...]
         else:  # the scan: the memory step of inference, frame after frame
             state = self.memory.empty_state(B, device=p.device)  # fp32 entries, as at inference
             fused_p, fused_c = [], []

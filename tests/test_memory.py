@@ -254,8 +254,9 @@ def test_windows_read_at_once_exactly_as_the_scan_would(window, capacity, write,
         p_k, c_k, state = memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
         scan_p.append(p_k)
         scan_c.append(c_k)
-    at_once = memory.read_windows(p, c, t, valid)
-    assert (at_once is not None) == parallel  # consolidation or fused writes need the scan
-    if parallel:
-        torch.testing.assert_close(at_once[0], torch.stack(scan_p, 1), atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(at_once[1], torch.stack(scan_c, 1), atol=1e-5, rtol=1e-5)
+    for frames in (list(range(window)), [window - 1], [1, window - 1]):  # all frames, the last, a subset
+        at_once = memory.read_windows(p, c, t, valid, frames)
+        assert (at_once is not None) == parallel  # consolidation or fused writes need the scan
+        if parallel:
+            torch.testing.assert_close(at_once[0], torch.stack(scan_p, 1)[:, frames], atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(at_once[1], torch.stack(scan_c, 1)[:, frames], atol=1e-5, rtol=1e-5)
