@@ -16,8 +16,15 @@ import argparse
 import json
 from pathlib import Path
 
-from lerobot_policy_memoryvla.memory_suite import TASKS, make_memory_env
-from lerobot_policy_memoryvla.memory_suite.experiment import Clock, TrainSettings, evaluate, slug, train
+from lerobot_policy_memoryvla.memory_suite import DEFAULTS, TASKS, make_memory_env
+from lerobot_policy_memoryvla.memory_suite.experiment import (
+    Clock,
+    TrainSettings,
+    check_no_chunk_leak,
+    evaluate,
+    slug,
+    train,
+)
 from lerobot_policy_memoryvla.memory_suite.record import record
 
 # name -> policy overrides on top of the base (memory both, gate, merge, timestep encoding on).
@@ -28,7 +35,8 @@ VARIANTS: dict[str, dict[str, str]] = {
     "memory: none": {"memory_type": "none"},
     "fusion: add": {"memory_fusion": "add"},
     "timestep encoding: off": {"memory_timestep_encoding": "false"},
-    # An episode makes ~4 model calls; with L=2 the bank must consolidate before the decision.
+    # An episode makes ~6 model calls, so at inference a bank of L=2 consolidates before the decision; in
+    # training the 4 burn-in + 3 window frames overflow it too.
     "L=2, consolidation: merge": {"memory_length": "2"},
     "L=2, consolidation: fifo": {"memory_length": "2", "memory_consolidation": "fifo"},
 }
@@ -44,16 +52,16 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--steps", type=int, default=defaults.steps)
     parser.add_argument("--eval-episodes", type=int, default=100)
-    parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--only", action="append", help="run only these variants (by name)")
     args = parser.parse_args()
     args.output.mkdir(parents=True, exist_ok=True)
+    check_no_chunk_leak(DEFAULTS, defaults.chunk_size)
 
     clock = Clock()
     dataset = args.output / f"data_{slug(args.task)}"
     if not dataset.exists():
         clock.log(f"recording {args.episodes} {args.task} episodes -> {dataset}")
-        record(args.task, args.episodes, dataset, repo_id=f"local/{dataset.name}", image_size=args.image_size)
+        record(args.task, args.episodes, dataset, repo_id=f"local/{dataset.name}")
     results_path = args.output / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
     for name, overrides in VARIANTS.items():
@@ -70,7 +78,6 @@ def main() -> None:
             args.output / f"eval_{slug(name)}",
             clock,
             args.eval_episodes,
-            image_size=args.image_size,
         )
         results[name] = {
             "overrides": overrides,

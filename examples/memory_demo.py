@@ -3,10 +3,12 @@
 1. record expert demonstrations of ShellGame as a LeRobotDataset (the memory-suite recorder);
 2. ``lerobot-train --policy.type=memoryvla`` the tiny preset twice: with the PCMB (memory_type=both) and
    without it (memory_type=none, everything else identical);
-3. ``lerobot-eval`` both checkpoints in the gymnasium env (``--env.type=memory_suite``);
-4. print a table (task, episodes, success with / without memory, chance) and save a bar plot.
+3. ``lerobot-eval`` both checkpoints in the gymnasium env (``--env.type=memory_suite``) on three evaluation
+   seeds, and the no-memory one also with the action ensemble and with whole chunks executed (chunks are
+   memory too: with them it must still be at chance);
+4. print a table (success with 95% Wilson intervals, chance) and save a bar plot.
 
-    python examples/memory_demo.py [--task ShellGame] [--steps 1500] [--output DIR]
+    python examples/memory_demo.py [--task ShellGame] [--steps 2000] [--output DIR]
 """
 
 from __future__ import annotations
@@ -16,11 +18,20 @@ import json
 import time
 from pathlib import Path
 
-from lerobot_policy_memoryvla.memory_suite import TASKS, make_memory_env
-from lerobot_policy_memoryvla.memory_suite.experiment import Clock, TrainSettings, evaluate, slug, train
+from lerobot_policy_memoryvla.memory_suite import DEFAULTS, TASKS, make_memory_env
+from lerobot_policy_memoryvla.memory_suite.experiment import (
+    Clock,
+    TrainSettings,
+    check_no_chunk_leak,
+    evaluate,
+    slug,
+    train,
+    wilson_interval,
+)
 from lerobot_policy_memoryvla.memory_suite.record import record
 
 VARIANTS = {"memory": "both", "no memory": "none"}
+EVAL_SEEDS = (100_000, 200_000, 300_000)  # each: other episodes and other diffusion noise
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -38,8 +49,10 @@ def plot(rows: list[dict], path: Path) -> None:
             (width / 2, "no memory", "tab:gray", "without memory"),
         )
         for offset, key, color, label in bars:
-            ax.bar(i + offset, row[key], width, color=color, label=label if first else None)
-            ax.text(i + offset, row[key] + 1.5, f"{row[key]:.0f}%", ha="center", fontsize=9)
+            rate, (low, high) = row[key]["success"], row[key]["interval"]
+            ax.bar(i + offset, rate, width, color=color, label=label if first else None)
+            ax.errorbar(i + offset, rate, yerr=[[rate - low], [high - rate]], color="black", capsize=3)
+            ax.text(i + offset, high + 2, f"{rate:.0f}%", ha="center", fontsize=9)
         ax.hlines(
             row["chance"],
             i - width,
@@ -50,24 +63,43 @@ def plot(rows: list[dict], path: Path) -> None:
         )
     ax.set_xticks(range(len(rows)), [r["task"] for r in rows])
     ax.set_xlim(-0.7, len(rows) - 0.3)
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 110)
-    ax.set_title(f"MemoryVLA (tiny), {rows[0]['episodes']} eval episodes", fontsize=10)
+    ax.set_ylabel("success rate (%), 95% interval")
+    ax.set_ylim(0, 115)
+    ax.set_title(f"MemoryVLA (tiny), {rows[0]['memory']['episodes']} eval episodes each", fontsize=10)
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
 
+def cell(result: dict) -> str:
+    low, high = result["interval"]
+    return f"{result['success']:.1f}% [{low:.1f}, {high:.1f}] (n={result['episodes']})"
+
+
 def table(rows: list[dict]) -> str:
     lines = [
-        "| task | episodes | success with memory | success without memory | chance |",
-        "|---|---|---|---|---|",
+        "| task | with memory | without memory | without memory, action ensemble | without memory, "
+        "n_action_steps = chunk | chance |",
+        "|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['task']} | {r['episodes']} | {r['memory']:.1f}% | {r['no memory']:.1f}% | {r['chance']:.1f}% |"
+            f"| {r['task']} | {cell(r['memory'])} | {cell(r['no memory'])} | {cell(r['no memory, ensemble'])} "
+            f"| {cell(r['no memory, whole chunk'])} | {r['chance']:.1f}% |"
         )
     return "\n".join(lines)
+
+
+def pooled(runs: list[dict]) -> dict:
+    """Success over all evaluation runs with its 95% Wilson interval, and each run's rate."""
+    n = sum(run["n_episodes"] for run in runs)
+    successes = sum(round(run["pc_success"] * run["n_episodes"] / 100) for run in runs)
+    return {
+        "success": 100 * successes / n,
+        "interval": wilson_interval(successes, n),
+        "episodes": n,
+        "per_seed": [run["pc_success"] for run in runs],
+    }
 
 
 def main() -> None:
@@ -80,29 +112,26 @@ def main() -> None:
         "--output", type=Path, help="output folder (must not exist); default outputs/demo/<date>_<time>"
     )
     parser.add_argument("--episodes", type=int, default=200, help="recorded demonstrations per task")
-    parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--steps", type=int, default=defaults.steps)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     parser.add_argument("--lr", type=float, default=defaults.lr)
-    parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("--eval-episodes", type=int, default=100, help="per evaluation seed")
     args = parser.parse_args()
     if args.output is None:
         args.output = Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
     if args.output.exists():
         raise SystemExit(f"{args.output} exists: remove it or choose another --output")
     settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr)
+    suite = DEFAULTS  # the recorder and every evaluation use the same suite settings
+    check_no_chunk_leak(suite, settings.chunk_size)
 
     clock = Clock()
     rows = []
     for task in args.task or ["ShellGame"]:
         dataset = args.output / f"data_{slug(task)}"
         clock.log(f"{task}: recording {args.episodes} expert episodes -> {dataset}")
-        record(task, args.episodes, dataset, repo_id=f"local/{dataset.name}", image_size=args.image_size)
-        row = {
-            "task": task,
-            "episodes": args.eval_episodes,
-            "chance": 100 * make_memory_env(task).unwrapped.chance,
-        }
+        record(task, args.episodes, dataset, repo_id=f"local/{dataset.name}", settings=suite)
+        row = {"task": task, "chance": 100 * make_memory_env(task).unwrapped.chance}
         for name, memory_type in VARIANTS.items():
             tag = f"{slug(task)}_{memory_type}"
             overrides = {**settings.policy_overrides, "memory_type": memory_type}
@@ -111,17 +140,42 @@ def main() -> None:
                 f"{task}: lerobot-train memoryvla (tiny), memory_type={memory_type}, {settings.steps} steps"
             )
             checkpoint = train(dataset, args.output / f"train_{tag}", variant, clock)
-            clock.log(f"{task}: lerobot-eval {checkpoint} on {args.eval_episodes} episodes")
-            overall = evaluate(
-                checkpoint,
-                task,
-                args.output / f"eval_{tag}",
-                clock,
-                args.eval_episodes,
-                image_size=args.image_size,
+            runs = []
+            for seed in EVAL_SEEDS:
+                clock.log(f"{task}: lerobot-eval {checkpoint} on {args.eval_episodes} episodes, seed {seed}")
+                runs.append(
+                    evaluate(
+                        checkpoint,
+                        task,
+                        args.output / f"eval_{tag}_{seed}",
+                        clock,
+                        args.eval_episodes,
+                        suite=suite,
+                        seed=seed,
+                    )
+                )
+            row[name] = {**pooled(runs), "checkpoint": str(checkpoint)}
+        # Chunks and the ensemble are memory too: the no-memory policy must stay at chance with both.
+        no_memory = row["no memory"]["checkpoint"]
+        for name, overrides in (
+            ("no memory, ensemble", {"action_ensemble": "true"}),
+            ("no memory, whole chunk", {"n_action_steps": str(settings.chunk_size)}),
+        ):
+            clock.log(f"{task}: lerobot-eval {no_memory} with {overrides}")
+            out = args.output / f"eval_{slug(task)}_{slug(name)}"
+            row[name] = pooled(
+                [
+                    evaluate(
+                        no_memory,
+                        task,
+                        out,
+                        clock,
+                        args.eval_episodes,
+                        suite=suite,
+                        policy_overrides=overrides,
+                    )
+                ]
             )
-            row[name] = overall["pc_success"]
-            row[f"{name} checkpoint"] = str(checkpoint)
         rows.append(row)
 
     (args.output / "results.md").write_text(table(rows) + "\n")
@@ -129,7 +183,13 @@ def main() -> None:
     plot(rows, args.output / "results.png")
     print("\n" + table(rows) + "\n")
     for r in rows:
-        print(f"checkpoints:  {r['memory checkpoint']}\n              {r['no memory checkpoint']}")
+        memory_ok = r["memory"]["success"] >= 90
+        chance_ok = all(abs(r[k]["success"] - r["chance"]) <= 15 for k in r if k.startswith("no memory"))
+        print(
+            f"{r['task']}: memory >= 90%: {'yes' if memory_ok else 'NO'}; every no-memory variant within 15 "
+            f"points of chance: {'yes' if chance_ok else 'NO'}"
+        )
+        print(f"checkpoints:  {r['memory']['checkpoint']}\n              {r['no memory']['checkpoint']}")
     print(f"eval results: {args.output}/eval_*/eval_info.json")
     print(f"table: {args.output / 'results.md'}   plot: {args.output / 'results.png'}")
     print(f"total time: {clock.elapsed():.0f} s")

@@ -166,6 +166,7 @@ class ActionExpert(nn.Module):
         beta_schedule: str = "squaredcos_cap_v2",
         repeated_diffusion_steps: int = 4,
         cfg_dropout: float = 0.1,
+        timestep_spacing: str = "trailing",
         clip_sample: bool = True,
     ):
         super().__init__()
@@ -185,13 +186,13 @@ class ActionExpert(nn.Module):
         self.cfg_dropout = cfg_dropout
         schedule = dict(num_train_timesteps=num_train_timesteps, beta_schedule=beta_schedule)
         self.noise_scheduler = DDPMScheduler(prediction_type="epsilon", clip_sample=False, **schedule)
-        # "trailing" spacing starts sampling at the last training step (pure noise under this schedule).
-        # There 1/sqrt(alpha_bar) is ~2000, so without clipping the first predicted clean chunk amplifies
-        # any error of eps; clipping it to [-1, 1] (the range of normalised actions) keeps it bounded.
+        # "trailing" starts at the last training step (pure noise under this schedule), where 1/sqrt(alpha_bar)
+        # is ~2000: unclipped, the first predicted clean chunk amplifies any error of eps; clipping it to
+        # [-1, 1] (the range of normalised actions) keeps it bounded. "leading" (90, ..., 0) is the authors'.
         self.sampler = DDIMScheduler(
             prediction_type="epsilon",
             set_alpha_to_one=True,
-            timestep_spacing="trailing",
+            timestep_spacing=timestep_spacing,
             clip_sample=clip_sample,
             clip_sample_range=1.0,
             **schedule,
@@ -214,6 +215,7 @@ class ActionExpert(nn.Module):
             beta_schedule=config.beta_schedule,
             repeated_diffusion_steps=config.repeated_diffusion_steps,
             cfg_dropout=config.cfg_dropout,
+            timestep_spacing=config.timestep_spacing,
             clip_sample=config.clip_sample,
         )
 

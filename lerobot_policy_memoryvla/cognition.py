@@ -140,6 +140,10 @@ class VisionLanguageCognition(nn.Module):
     def num_perceptual_tokens(self) -> int:
         return self.vision_backbone.num_patches
 
+    @property
+    def cognitive_dim(self) -> int:
+        return self.llm.config.hidden_size
+
     def forward(self, images: Tensor, tokens: Tensor, attention_mask: Tensor) -> tuple[Tensor, Tensor]:
         """images [B, 3, H, W] in [0, 1]; tokens/attention_mask [B, S] as ``[BOS, prompt, EOS, pad...]``."""
         mask = attention_mask.bool()

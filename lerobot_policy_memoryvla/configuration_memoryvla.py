@@ -8,6 +8,7 @@ more, so a saved ``config.json`` rebuilds exactly the same network without knowi
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -138,6 +139,10 @@ FUSION_TYPES = ("gate", "add")
 CONSOLIDATION_TYPES = ("merge", "fifo")
 MEMORY_WRITE_TYPES = ("raw", "fused")
 LOSS_FRAMES = ("all", "last")
+LOSS_WEIGHTINGS = ("frames", "episodes")
+AUGMENT_SCOPES = ("window", "frame")
+ACTION_PADDINGS = ("mask", "neutral")
+TIMESTEP_SPACINGS = ("trailing", "leading")
 DTYPES = ("float32", "bfloat16", "float16")
 
 
@@ -209,10 +214,26 @@ class MemoryVLAConfig(PreTrainedConfig):
             them in temporal order and each frame reads the detached entries of the frames before it.
         memory_stride: frames between two window entries. None = `n_action_steps` (1 with the action
             ensemble), so that one entry is one model call at inference, in the same timestep unit.
+        memory_burn_in: older frames loaded before the window (at `memory_burn_in_stride`) that only fill
+            the bank: they pass the VLM and the memory step without gradients and get no loss. With
+            burn_in + window > memory_length the training bank overflows and consolidates, as the inference
+            bank does once an episode is longer than L model calls; 0 = the window alone (the bank starts
+            empty at the window's first frame).
+        memory_burn_in_stride: frames between two burn-in entries; None = `memory_stride`. A coarser stride
+            reaches further back for the same cost.
         loss_frames: "all" supervises the action chunk of every frame of the window (the authors' group
             loader); "last" only the current frame.
+        loss_weighting: how the supervised frames of a window are weighted so that the objective does not
+            depend on a frame's place in its episode (a window ends at a uniformly sampled frame, so
+            without weights the first frames of an episode are supervised by W windows and the last by
+            one). "frames": every frame of the dataset has the same expected weight (long episodes weigh
+            more, as with single-frame policies); "episodes": every episode has the same total weight (the
+            authors' group loader draws whole trajectories). Both need the episode lengths, which the policy
+            reads from the dataset metadata that lerobot-train passes (`make_policy(ds_meta=...)`).
         augment_images: the paper's augmentation (random resized crop of 90% area, brightness, contrast,
-            saturation, hue), drawn once per window, training only.
+            saturation, hue), training only.
+        augment_scope: "window" draws one augmentation per window and applies it to all of its frames (the
+            camera does not jump within a history); "frame" draws one per frame (the authors' loader).
         fps: dataset frame rate, used to turn sample timestamps into frame indices. None = taken from the
             dataset when the policy is built for training; a value other than the dataset's is an error.
 
@@ -224,11 +245,19 @@ class MemoryVLAConfig(PreTrainedConfig):
         perception_attention: cross-attention from the action tokens to the fused perceptual tokens in
             every block (off: the CogACT action expert, conditioned on the cognitive token only).
         num_train_timesteps / beta_schedule: diffusion noise schedule (diffusers names).
-        num_inference_steps: DDIM sampling steps (eta 0, "trailing" spacing: 99, 89, ..., 9 for 10 of 100).
+        num_inference_steps: DDIM sampling steps (eta 0).
+        timestep_spacing: the DDIM timesteps (diffusers' names). "trailing": 99, 89, ..., 9 for 10 of 100
+            steps, starting from the last training step (pure noise under this schedule); "leading": 90, 80,
+            ..., 0, the authors' (CogACT's "ddim10" respacing). The authors' sampler is "leading" with
+            `clip_sample=false`.
         clip_sample: clip each predicted clean chunk to [-1, 1], the range of normalised actions. The
-            authors' sampler does not clip (set False to reproduce it exactly); at the first step
-            1/sqrt(alpha_bar) is about 2000 under this schedule, so clipping keeps sampling stable.
+            default (trailing, clipped) is stable: at t=99 1/sqrt(alpha_bar) is about 2000 under this
+            schedule, so an unclipped first step amplifies any error of eps by that factor.
         repeated_diffusion_steps: noise draws per training sample.
+        action_padding: chunk steps past the episode end. "mask": excluded from the loss, each chunk averaged
+            over its real steps; "neutral": the authors' choice, filled with the neutral action (zero motion,
+            the gripper held at its last value; meant for delta end-effector actions) by the preprocessor and
+            supervised like the others (element-wise mean over all T x A values).
         cfg_dropout: probability of replacing the fused cognitive token by the learned unconditional
             embedding during training.
         cfg_scale: classifier-free guidance scale at inference; 1 skips the unconditional branch.
@@ -296,8 +325,12 @@ class MemoryVLAConfig(PreTrainedConfig):
     # History-window training.
     memory_window: int = 16
     memory_stride: int | None = None
+    memory_burn_in: int = 0
+    memory_burn_in_stride: int | None = None
     loss_frames: str = "all"
+    loss_weighting: str = "frames"
     augment_images: bool = True
+    augment_scope: str = "window"
     fps: float | None = None
 
     # Action expert.
@@ -311,8 +344,10 @@ class MemoryVLAConfig(PreTrainedConfig):
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
     num_inference_steps: int = 10
+    timestep_spacing: str = "trailing"
     clip_sample: bool = True
     repeated_diffusion_steps: int = 4
+    action_padding: str = "mask"
     cfg_dropout: float = 0.1
     cfg_scale: float = 1.5
 
@@ -361,6 +396,10 @@ class MemoryVLAConfig(PreTrainedConfig):
         _check_choice("memory_consolidation", self.memory_consolidation, CONSOLIDATION_TYPES)
         _check_choice("memory_write", self.memory_write, MEMORY_WRITE_TYPES)
         _check_choice("loss_frames", self.loss_frames, LOSS_FRAMES)
+        _check_choice("loss_weighting", self.loss_weighting, LOSS_WEIGHTINGS)
+        _check_choice("augment_scope", self.augment_scope, AUGMENT_SCOPES)
+        _check_choice("action_padding", self.action_padding, ACTION_PADDINGS)
+        _check_choice("timestep_spacing", self.timestep_spacing, TIMESTEP_SPACINGS)
         _check_choice("dtype", self.dtype, DTYPES)
         if "model_type" not in self.llm_config:
             raise ValueError(f"`llm_config` needs a 'model_type' key, got keys {sorted(self.llm_config)}.")
@@ -384,8 +423,13 @@ class MemoryVLAConfig(PreTrainedConfig):
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
         if self.memory_stride is None:
             self.memory_stride = 1 if self.action_ensemble else self.n_action_steps
-        if self.memory_stride < 1:
-            raise ValueError(f"`memory_stride` must be >= 1, got {self.memory_stride}.")
+        if self.memory_burn_in_stride is None:
+            self.memory_burn_in_stride = self.memory_stride
+        for name in ("memory_stride", "memory_burn_in_stride"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+        if self.memory_burn_in < 0:
+            raise ValueError(f"`memory_burn_in` must be >= 0, got {self.memory_burn_in}.")
         if self.n_action_steps > self.chunk_size:
             raise ValueError(
                 f"`n_action_steps` ({self.n_action_steps}) cannot exceed `chunk_size` ({self.chunk_size})."
@@ -466,12 +510,20 @@ class MemoryVLAConfig(PreTrainedConfig):
         return [-(self.memory_window - 1 - k) * self.memory_stride for k in range(self.memory_window)]
 
     @property
+    def burn_in_offsets(self) -> list[int]:
+        """Frame offsets of the burn-in entries, oldest first, ending one burn-in stride before the window."""
+        first = self.window_offsets[0]
+        return [
+            first - (self.memory_burn_in - k) * self.memory_burn_in_stride for k in range(self.memory_burn_in)
+        ]
+
+    @property
     def supervised_offsets(self) -> list[int]:
         return self.window_offsets if self.loss_frames == "all" else [0]
 
     @property
     def observation_delta_indices(self) -> list[int]:
-        return self.window_offsets
+        return self.burn_in_offsets + self.window_offsets
 
     @property
     def action_delta_indices(self) -> list[int]:
@@ -513,6 +565,29 @@ class MemoryVLAConfig(PreTrainedConfig):
         if self.gripper_index is not None and not 0 <= self.gripper_index < self.action_dim:
             raise ValueError(
                 f"`gripper_index` {self.gripper_index} is outside the action vector of size {self.action_dim}."
+            )
+        if self.gripper_index is None and self.action_dim == 7:
+            logging.warning(
+                "7-D actions with `gripper_index` unset: the last dimension is normalised like the others and "
+                "never binarised. For a 7-DoF arm (xyz, rotation, gripper) set --policy.gripper_index=6."
+            )
+        call_stride = 1 if self.action_ensemble else self.n_action_steps
+        if self.memory_stride != call_stride:
+            calls = (
+                "the action ensemble calls the model every frame"
+                if self.action_ensemble
+                else (
+                    f"n_action_steps={self.n_action_steps} calls the model every {self.n_action_steps} frames"
+                )
+            )
+            logging.warning(
+                "memory_stride=%d (the frames between two memory entries in training) but %s: at inference a "
+                "memory timestep then counts %d frames instead of %d, another unit than the model was "
+                "trained with.",
+                self.memory_stride,
+                calls,
+                call_stride,
+                self.memory_stride,
             )
 
 

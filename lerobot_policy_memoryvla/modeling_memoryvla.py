@@ -104,14 +104,16 @@ class MemoryVLA(nn.Module):
         chunks: Tensor,
         chunk_pad: Tensor,
         supervised: list[int],
+        state: MemoryState | None = None,
         **noise,
     ) -> Tensor:
         """Diffusion loss of the supervised frames of B history windows of W frames.
 
-        The bank starts empty and is built in temporal order; each frame reads the entries of the frames
-        before it (written detached), exactly as W successive inference calls would. When no bank can
-        consolidate within the window (W <= L, raw writes) every frame's bank is known up front and the
-        supervised frames read at once (``read_windows``); otherwise the inference memory step scans the frames.
+        The bank starts empty (or at ``state``, the bank a burn-in built) and is built in temporal order;
+        each frame reads the entries of the frames before it (written detached), exactly as W successive
+        inference calls would. When the bank starts empty and cannot consolidate within the window (W <= L,
+        raw writes) every frame's bank is known up front and the supervised frames read at once
+        (``read_windows``); otherwise the inference memory step scans the frames.
 
         Args:
             p: [B, W, N_p, d_p] and c: [B, W, 1, d_c] working-memory tokens of every frame.
@@ -123,11 +125,13 @@ class MemoryVLA(nn.Module):
             [B, S] loss per supervised frame (0 for padded ones).
         """
         B, W = valid.shape
-        fused = self.memory.read_windows(p, c, t, valid, supervised)  # at once when no bank consolidates
+        # At once when no bank consolidates.
+        fused = self.memory.read_windows(p, c, t, valid, supervised) if state is None else None
         if fused is not None:
             fused_p, fused_c = fused[0].flatten(0, 1), fused[1].flatten(0, 1)  # [B*S, ...]
         else:  # the scan: the memory step of inference, frame after frame
-            state = self.memory.empty_state(B, device=p.device)  # fp32 entries, as at inference
+            if state is None:
+                state = self.memory.empty_state(B, device=p.device)  # fp32 entries, as at inference
             fused_p, fused_c = [], []
             for k in range(W):
                 p_k, c_k, state = self.memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
@@ -150,12 +154,15 @@ class MemoryVLA(nn.Module):
         )  # [B, S]
 
 
-def augment_windows(images: Tensor) -> Tensor:
-    """The paper's training augmentation, drawn once per window and applied to all of its frames.
+def augment_windows(images: Tensor, scope: str = "window") -> Tensor:
+    """The paper's training augmentation, drawn once per window and applied to all of its frames
+    (``scope="window"``) or drawn for every frame (``scope="frame"``).
 
     Random resized crop of 90% of the area (aspect 1), additive brightness +-0.2, contrast and
     saturation x[0.8, 1.2], hue +-0.05, in this order. images: [B, W, 3, H, W] in [0, 1].
     """
+    if scope == "frame":  # every frame a window of its own
+        return augment_windows(images.flatten(0, 1)[:, None]).view_as(images)
     size = list(images.shape[-2:])
     out = []
     for window in images:  # [W, 3, H, W]
@@ -167,6 +174,28 @@ def augment_windows(images: Tensor) -> Tensor:
         x = TF.adjust_hue(x, torch.empty(()).uniform_(-0.05, 0.05).item())
         out.append(x)
     return torch.stack(out)
+
+
+def frame_loss_weights(
+    frame: Tensor, length: Tensor, supervised_offsets: list[int], mean_length: float | None = None
+) -> Tensor:
+    """[B, S] loss weight of each supervised frame of B windows that end at frame ``frame`` [B] of
+    episodes of ``length`` [B] frames (the window's ``supervised_offsets``, <= 0, relative to its end).
+
+    Windows end at uniformly sampled frames, so frame j of an episode of n frames is supervised by the
+    windows ending at j - o for the offsets o with j - o < n: ``count(j)`` of them, W mid-episode but fewer
+    near the episode's end. Weighting it by 1 / count(j) gives every frame the same total weight, 1 (the
+    sum over the windows that hold it), and a sample's weights sum to 1 on average. With ``mean_length``,
+    each weight is also scaled by mean_length / n: every episode then has the same total weight instead.
+    Padding slots before the episode start (j < 0) get 0.
+    """
+    offsets = torch.tensor(supervised_offsets, device=frame.device, dtype=frame.dtype)  # [S]
+    j = frame[:, None] + offsets  # [B, S] the supervised frames
+    count = ((j[:, :, None] - offsets) < length[:, None, None]).sum(-1)  # [B, S], >= 1 for real frames
+    weight = torch.where(j >= 0, 1.0 / count.clamp(min=1), 0.0)  # [B, S]
+    if mean_length is not None:
+        weight = weight * (mean_length / length[:, None])
+    return weight.float()
 
 
 class MemoryVLAPolicy(PreTrainedPolicy):
@@ -202,6 +231,12 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                 )
         self.config = config
         self.model = MemoryVLA(config, load_pretrained_weights=load_pretrained_weights)
+        # [E, 2] (first dataset index, length) per episode index: frame indices and loss weights in training.
+        self.register_buffer("_episodes", None, persistent=False)
+        self._warned_unweighted = False
+        episodes = getattr(dataset_meta, "episodes", None)
+        if episodes is not None:
+            self.set_episodes(episodes["episode_index"], episodes["dataset_from_index"], episodes["length"])
         if load_pretrained_weights:
             self._load_starting_points()
         if config.compile_model:  # in place: parameter names and checkpoints stay the same
@@ -282,6 +317,18 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                 "(OpenVLA-7B for LIBERO, CogACT-Large for Bridge/Fractal). Convert one with "
                 "`python -m lerobot_policy_memoryvla.convert` and pass --policy.pretrained_vlm=<folder>."
             )
+
+    def set_episodes(self, episode_index, first_index, length) -> None:
+        """The training dataset's episodes (as in its metadata: episode index, global index of the first
+        frame, number of frames), for the frame indices and the loss weights of ``loss_weighting``;
+        ``make_policy`` passes them through ``dataset_meta``. Custom training loops call this themselves."""
+        episode_index = torch.as_tensor(episode_index, dtype=torch.long)
+        table = torch.full((int(episode_index.max()) + 1, 2), -1, dtype=torch.long)
+        table[episode_index] = torch.stack(
+            [torch.as_tensor(first_index, dtype=torch.long), torch.as_tensor(length, dtype=torch.long)], 1
+        )
+        device = next(self.parameters()).device
+        self._episodes = table.to(device)
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """Our card instead of LeRobot's template (which knows only in-tree policies); see ``hub.model_card``."""
@@ -468,10 +515,31 @@ class MemoryVLAPolicy(PreTrainedPolicy):
 
     # Training -----------------------------------------------------------------------------------------
 
-    def _window_timesteps(self, batch: dict[str, Tensor]) -> Tensor:
-        """[B, W] memory timesteps: absolute frame index in the episode / memory_stride."""
+    def _episode_rows(self, batch: dict[str, Tensor]) -> Tensor | None:
+        """[B, 2] (first index, length) of each sample's episode, or None without the dataset's episodes."""
+        if self._episodes is None or "episode_index" not in batch or "index" not in batch:
+            return None
+        episode = batch["episode_index"].reshape(-1).long().to(self._episodes.device)
+        known = (episode >= 0) & (episode < self._episodes.shape[0])
+        rows = self._episodes[episode.clamp(0, self._episodes.shape[0] - 1)]
+        if not (known & (rows[:, 1] > 0)).all():
+            bad = int(episode[~(known & (rows[:, 1] > 0))][0])
+            raise KeyError(
+                f"episode_index {bad} is not among the {int((self._episodes[:, 1] > 0).sum())} episodes the policy "
+                "was given (set_episodes / the dataset metadata): the batch comes from another dataset."
+            )
+        return rows
+
+    def _frame_index(self, batch: dict[str, Tensor], episodes: Tensor | None) -> Tensor:
+        """[B] the sample's frame index in its episode: global index minus the episode's first index when
+        the episodes are known, else timestamp x fps (timestamps must then restart at 0 per episode)."""
+        if episodes is not None:
+            return (batch["index"].reshape(-1).to(episodes.device) - episodes[:, 0]).double()
         if "timestamp" not in batch:
-            raise KeyError("Training batch has no 'timestamp' (needed for the memory timesteps).")
+            raise KeyError(
+                "Training batch has neither 'index' + 'episode_index' (with the dataset's episodes) nor "
+                "'timestamp': the memory timesteps need the frame index."
+            )
         if self.config.fps is None:
             raise ValueError("`fps` is unknown: build the policy with dataset_meta or set --policy.fps.")
         exact = batch["timestamp"].double() * self.config.fps  # [B]
@@ -482,59 +550,114 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                 f"Timestamp {float(batch['timestamp'][worst]):.4f} s x fps {self.config.fps} = "
                 f"{float(exact[worst]):.3f} is not a whole frame: `fps` does not match the dataset's."
             )
-        frame = frame.float()
-        offsets = torch.tensor(self.config.window_offsets, device=frame.device, dtype=frame.dtype)
-        return (frame[:, None] + offsets) / self.config.memory_stride  # [B, W]
+        return frame
+
+    def _memory_timesteps(self, frame: Tensor) -> Tensor:
+        """[B, F] memory timesteps of the loaded frames (burn-in, then window) of samples at frame ``frame``
+        [B]: the frame index in the episode / memory_stride, the model-call count at inference."""
+        offsets = torch.tensor(self.config.observation_delta_indices, device=frame.device, dtype=frame.dtype)
+        return ((frame[:, None] + offsets) / self.config.memory_stride).float()
+
+    def _loss_weights(self, frame: Tensor, episodes: Tensor | None, valid: Tensor) -> Tensor:
+        """[B, S] weights of the supervised frames (see ``frame_loss_weights``); valid: [B, S]."""
+        if episodes is not None:
+            lengths = episodes[:, 1].to(frame.dtype)
+            mean_length = None
+            if self.config.loss_weighting == "episodes":
+                known = self._episodes[:, 1]
+                mean_length = float(known[known > 0].float().mean())
+            return frame_loss_weights(frame, lengths, self.config.supervised_offsets, mean_length).to(
+                valid.device
+            )
+        if not self._warned_unweighted and valid.shape[1] > 1:
+            logging.warning(
+                "The policy does not know the dataset's episodes (built without dataset_meta, or the batch "
+                "lacks 'index'/'episode_index'): each window's frames are averaged, which weights an episode's "
+                "first frames up to memory_window times more than its last. Call policy.set_episodes(...)."
+            )
+            self._warned_unweighted = True
+        return valid.float() / valid.float().sum(1, keepdim=True).clamp(min=1)
+
+    def _encode_frames(
+        self, images: Tensor, valid: Tensor, batch: dict[str, Tensor]
+    ) -> tuple[Tensor, Tensor]:
+        """Working-memory tokens of B x F frames: p [B, F, N_p, d_p], c [B, F, 1, d_c]. Only real frames go
+        through the VLM; padded slots (before the episode start) are neither written to the bank nor
+        supervised, so their tokens are never read: they stay zero."""
+        B, F = valid.shape
+        real = valid.flatten().nonzero().squeeze(1)  # [R] indices into B*F
+        p = images.new_zeros(B * F, self.model.cognition.num_perceptual_tokens, self.config.perceptual_dim)
+        c = images.new_zeros(B * F, 1, self.model.cognition.cognitive_dim)
+        if real.numel():
+            tokens = repeat(batch[OBS_LANGUAGE_TOKENS], "b s -> (b f) s", f=F).index_select(0, real)  # [R, S]
+            mask = repeat(batch[OBS_LANGUAGE_ATTENTION_MASK], "b s -> (b f) s", f=F).index_select(0, real)
+            p_real, c_real = self.model.cognition(
+                images.flatten(0, 1).index_select(0, real), tokens, mask
+            )  # [R, N_p, d_p], [R, 1, d_c]
+            p = p.to(p_real.dtype).index_copy(0, real, p_real)
+            c = c.to(c_real.dtype).index_copy(0, real, c_real)
+        return p.unflatten(0, (B, F)), c.unflatten(0, (B, F))
+
+    def _burn_in(self, p: Tensor, c: Tensor, t: Tensor, valid: Tensor) -> MemoryState:
+        """The bank after the burn-in frames (p [B, H, ...], t / valid [B, H]), built with the memory step."""
+        state = self.model.memory.empty_state(valid.shape[0], device=p.device)
+        for k in range(valid.shape[1]):
+            if valid[:, k].any():  # a step that writes no row leaves the banks as they are
+                _, _, state = self.model.memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
+        return state
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean", **noise) -> tuple[Tensor, dict]:
-        """Diffusion loss over history windows (see ``MemoryVLA.window_loss``).
+        """Diffusion loss over history windows (see ``MemoryVLA.window_loss``), after the burn-in frames
+        (``memory_burn_in``) filled the bank, each supervised frame weighted as ``loss_weighting`` says.
 
         ``reduction="none"`` returns the per-sample loss [B] (LeRobot's sample weighting).
         """
-        key = self.config.camera_key
-        images = self._camera(batch, ndim=None)  # [B, W, 3, H, W] (or [B, 3, H, W] for W = 1)
+        key, H, W = self.config.camera_key, self.config.memory_burn_in, self.config.memory_window
+        images = self._camera(batch, ndim=None)  # [B, H+W, 3, H, W] (or [B, 3, H, W] for one frame)
         if images.ndim == 4:
             images = images[:, None]
         if images.ndim != 5:
             raise ValueError(
-                f"Camera {key!r} must be [B, W, 3, H, W] in training, got {tuple(images.shape)}."
+                f"Camera {key!r} must be [B, frames, 3, H, W] in training, got {tuple(images.shape)}."
             )
-        B, W = images.shape[:2]
-        if self.config.memory_window != W:
+        B, F = images.shape[:2]
+        if F != H + W:
             raise ValueError(
-                f"{key!r} has {W} frames per sample but memory_window is {self.config.memory_window}; "
-                "build the dataset with the policy's delta indices."
+                f"{key!r} has {F} frames per sample but the policy loads {H + W} (memory_burn_in {H} + "
+                f"memory_window {W}); build the dataset with the policy's delta indices."
             )
         pad_key = f"{key}_is_pad"
-        pad = batch[pad_key].reshape(B, W) if pad_key in batch else torch.zeros(B, W, dtype=torch.bool)
-        valid = ~pad.to(images.device)  # [B, W]
+        pad = batch[pad_key].reshape(B, F) if pad_key in batch else torch.zeros(B, F, dtype=torch.bool)
+        valid = ~pad.to(images.device)  # [B, F]
         if self.training and self.config.augment_images:
-            images = augment_windows(images)
-        # Only real frames go through the VLM. Padded slots (before the episode start) are neither written
-        # to the bank nor supervised, so their working-memory tokens are never read: they stay zero.
-        real = valid.flatten().nonzero().squeeze(1)  # [R] indices into B*W
-        tokens = repeat(batch[OBS_LANGUAGE_TOKENS], "b s -> (b w) s", w=W).index_select(0, real)  # [R, S]
-        mask = repeat(batch[OBS_LANGUAGE_ATTENTION_MASK], "b s -> (b w) s", w=W).index_select(0, real)
-        p_real, c_real = self.model.cognition(
-            images.flatten(0, 1).index_select(0, real), tokens, mask
-        )  # [R, N_p, d_p], [R, 1, d_c]
-        p = p_real.new_zeros((B * W, *p_real.shape[1:])).index_copy(0, real, p_real).unflatten(0, (B, W))
-        c = c_real.new_zeros((B * W, *c_real.shape[1:])).index_copy(0, real, c_real).unflatten(0, (B, W))
+            images = augment_windows(images, self.config.augment_scope)
+        episodes = self._episode_rows(batch)
+        frame = self._frame_index(batch, episodes).to(images.device)  # [B]
+        t = self._memory_timesteps(frame)  # [B, F]
+
+        state = None
+        if H:  # no gradients, no loss: the burn-in only fills the bank
+            with torch.no_grad():
+                p_h, c_h = self._encode_frames(images[:, :H], valid[:, :H], batch)
+                state = self._burn_in(p_h, c_h, t[:, :H], valid[:, :H])
+        p, c = self._encode_frames(images[:, H:], valid[:, H:], batch)  # [B, W, ...]
 
         if ACTION not in batch:
             raise KeyError(f"The training batch has no {ACTION!r}; it has {sorted(batch)}.")
         actions = batch[ACTION]  # [B, T_loaded, A]
         check_finite(actions, ACTION, batch)
         action_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(actions.shape[:2], dtype=torch.bool))
+        if self.config.action_padding == "neutral":  # the preprocessor filled them: supervise every step
+            action_pad = torch.zeros_like(action_pad)
         chunks = actions[:, self._chunk_index]  # [B, S, T, A]
         chunk_pad = action_pad.to(actions.device)[:, self._chunk_index]  # [B, S, T]
         supervised = [self.config.window_offsets.index(o) for o in self.config.supervised_offsets]
         losses = self.model.window_loss(
-            p, c, self._window_timesteps(batch), valid, chunks, chunk_pad, supervised, **noise
+            p, c, t[:, H:], valid[:, H:], chunks, chunk_pad, supervised, state=state, **noise
         )  # [B, S]
-        weight = valid[:, supervised].float()  # padding frames get no loss
-        per_sample = (losses * weight).sum(1) / weight.sum(1).clamp(min=1)  # [B]
-        info = {"memory_frames": valid.float().sum(1).mean().item(), "vlm_frames": real.numel()}
+        weight = self._loss_weights(frame, episodes, valid[:, H:][:, supervised])  # [B, S]
+        per_sample = (losses * weight).sum(1)  # [B]
+        info = {"memory_frames": valid.float().sum(1).mean().item(), "vlm_frames": int(valid.sum())}
         if reduction == "none":
             return per_sample, info
         return per_sample.mean(), info

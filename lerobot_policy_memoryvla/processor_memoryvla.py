@@ -268,6 +268,41 @@ class MemoryVLABinarizeGripperStep(_PolicyActionStep):
         return {"index": self.index, "low": self.low, "high": self.high, "outputs": self.outputs}
 
 
+@dataclass
+@ProcessorStepRegistry.register(name="memoryvla_neutral_action_padding")
+class MemoryVLANeutralPaddingStep(ProcessorStep):
+    """Fills the chunk steps past the episode end (``action_is_pad``) with the neutral action: zero motion,
+    the gripper (``gripper_index``) at the value LeRobot's padding repeats, i.e. its last real one. Runs
+    before the normaliser; training only (the preprocessor sees no action at inference)."""
+
+    gripper_index: int | None = None
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        action = transition.get(TransitionKey.ACTION)
+        pad = (transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}).get(f"{ACTION}_is_pad")
+        if action is None or pad is None:
+            return transition
+        pad = torch.as_tensor(pad, device=action.device).bool()
+        if pad.shape != action.shape[:-1]:
+            raise ValueError(
+                f"'{ACTION}_is_pad' has shape {tuple(pad.shape)}; actions {tuple(action.shape)}."
+            )
+        motion = torch.ones(action.shape[-1], dtype=torch.bool, device=action.device)  # [A]
+        if self.gripper_index is not None:
+            motion[self.gripper_index] = False
+        new_transition = transition.copy()
+        new_transition[TransitionKey.ACTION] = action.masked_fill(pad[..., None] & motion, 0.0)
+        return new_transition
+
+    def get_config(self) -> dict[str, Any]:
+        return {"gripper_index": self.gripper_index}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+
 def _gripper_range(stats: dict | None, index: int) -> tuple[float, float]:
     if not stats or ACTION not in stats or "min" not in stats[ACTION]:
         return 0.0, 1.0  # the paper's convention: 0 open, 1 closed
@@ -323,6 +358,8 @@ def required_processor_steps(config: MemoryVLAConfig) -> dict[str, list[str]]:
     """Registry names of the steps each saved pipeline of this config must hold (what the factory builds
     and the policy cannot run correctly without), keyed by pipeline name."""
     pre = [MemoryVLAPromptTokenizerStep, MemoryVLAResizeImageStep, NormalizerProcessorStep]
+    if config.action_padding == "neutral":
+        pre.append(MemoryVLANeutralPaddingStep)
     post = [MemoryVLAClipActionStep, UnnormalizerProcessorStep]
     if config.gripper_index is not None and config.binarize_gripper:
         post.append(MemoryVLABinarizeGripperStep)
@@ -456,6 +493,7 @@ def make_memoryvla_pre_post_processors(
         tokenizer,
         steps.to_device,
         MemoryVLAResizeImageStep(image_key=config.camera_key, size=config.image_size),
+        *([MemoryVLANeutralPaddingStep(gripper)] if config.action_padding == "neutral" else []),
         steps.normalize,
         MemoryVLAClipActionStep(),
     ]

@@ -411,7 +411,7 @@ def test_lerobot_eval_and_lerobot_train_run_a_converted_checkpoint(converted_mem
         f"--output_dir={tmp_path / 'eval'}",
     )
     assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
-    record("ShellGame", 2, tmp_path / "data", repo_id="local/data", image_size=64, progress=False)
+    record("ShellGame", 2, tmp_path / "data", repo_id="local/data", progress=False)
     run(
         str(BIN / "lerobot-train"),
         f"--policy.path={output}",

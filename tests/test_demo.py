@@ -16,7 +16,7 @@ ROOT = Path(__file__).parents[1]
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("suite")
-    record("ShellGame", 4, root / "data", repo_id="local/data", image_size=64, progress=False)
+    record("ShellGame", 4, root / "data", repo_id="local/data", progress=False)
     settings = TrainSettings(steps=2, batch_size=2, num_workers=0)
     return train(root / "data", root / "train", settings, Clock())
 
@@ -73,7 +73,12 @@ def test_demo_script_end_to_end(tmp_path):
     result = subprocess.run(command, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     rows = json.loads((output / "results.json").read_text())
-    assert rows[0]["task"] == "ShellGame" and rows[0]["episodes"] == 2
-    assert {"memory", "no memory", "chance"} <= set(rows[0])
+    row = rows[0]
+    assert row["task"] == "ShellGame" and abs(row["chance"] - 100 / 3) < 1e-6
+    for variant in ("memory", "no memory"):  # three evaluation seeds of 2 episodes, pooled
+        assert row[variant]["episodes"] == 6 and len(row[variant]["per_seed"]) == 3
+        low, high = row[variant]["interval"]
+        assert 0 <= low <= row[variant]["success"] <= high <= 100 and high - low > 20  # n=6: wide
+    assert row["no memory, ensemble"]["episodes"] == row["no memory, whole chunk"]["episodes"] == 2
     assert (output / "results.png").stat().st_size > 0
-    assert "success with memory" in result.stdout and "results.png" in result.stdout
+    assert "with memory" in result.stdout and "results.png" in result.stdout

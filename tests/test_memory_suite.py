@@ -9,7 +9,7 @@ from lerobot.envs.factory import make_env
 
 from lerobot_policy_memoryvla.memory_suite import TASKS, MemorySuiteEnv, make_memory_env
 from lerobot_policy_memoryvla.memory_suite.record import record
-from lerobot_policy_memoryvla.memory_suite.tasks import AGENT_START
+from lerobot_policy_memoryvla.memory_suite.tasks import SuiteSettings
 
 
 def play(env, seed: int, blind: bool = False) -> tuple[bool, list[np.ndarray]]:
@@ -38,37 +38,77 @@ def test_history_blind_expert_is_at_chance(task):
     assert abs(rate - chance) <= tolerance, (rate, chance)
 
 
-@pytest.mark.parametrize("task", ["ShellGame", "RememberColor-5"])
-def test_only_the_cue_frames_show_the_hidden_target(task):
-    """Changing the hidden target changes the cue frames and nothing that is visible afterwards."""
+CHOICE_TASKS = [t for t in sorted(TASKS) if t != "PushButtons"]
+
+
+def run_until_choice(env, seed: int, answer: int):
+    """Observations (pixels, state) and expert actions up to the first choice frame, answer fixed."""
+    observation, _ = env.reset(seed=seed, options={"answer": answer})
+    task = env.unwrapped
+    pixels, states, actions = [observation["pixels"]], [observation["agent_pos"]], []
+    while task.step_count < task.choice_start:
+        actions.append(task.expert_action())
+        observation, *_ = env.step(actions[-1])
+        pixels.append(observation["pixels"])
+        states.append(observation["agent_pos"])
+    return pixels, states, actions
+
+
+@pytest.mark.parametrize("task", CHOICE_TASKS)
+def test_nothing_but_the_cue_shows_the_answer(task):
+    """Episodes that differ only in the hidden answer: the cue frames differ; every later frame up to and
+    including the first choice frame, every state and every expert action are identical."""
     env = make_memory_env(task)
-    env.reset(seed=0)
-    layout = env.unwrapped
-    other = (layout.answer + 1) % len(layout.options)
-
-    def frame_with(answer):
-        original = layout.answer
-        layout.answer = answer
-        frame = layout.render()
-        layout.answer = original
-        return frame
-
-    assert not np.array_equal(frame_with(other), layout.render())  # the cue shows it
-    for _ in range(layout.choice_start):
-        env.step(layout.expert_action())
-    assert np.array_equal(frame_with(other), layout.render())  # the decision frame does not
+    for seed in range(5):
+        env.reset(seed=seed)
+        runs = [run_until_choice(env, seed, a) for a in range(len(env.unwrapped.options))]
+        cue = env.unwrapped.cue_steps
+        pixels, states, actions = runs[0]
+        for other_pixels, other_states, other_actions in runs[1:]:
+            assert not np.array_equal(other_pixels[0], pixels[0])  # the cue does show it
+            for k in range(cue, len(pixels)):
+                assert np.array_equal(other_pixels[k], pixels[k]), f"frame {k} differs"
+            assert np.array_equal(np.stack(other_states), np.stack(states))
+            assert np.array_equal(np.stack(other_actions), np.stack(actions))
 
 
-def test_pushed_buttons_look_like_unpushed_ones():
-    env = make_memory_env("PushButtons", expert_noise=0.0)
-    env.reset(seed=0)
-    layout = env.unwrapped
-    home = layout.render()
-    while layout.pressed == 0:
-        env.step(layout.expert_action())
-    env.step(layout.expert_action())  # released, moving back home
-    layout.agent = AGENT_START.copy()
-    assert np.array_equal(layout.render(), home)  # with the agent home again nothing shows the progress
+@pytest.mark.parametrize("task", CHOICE_TASKS)
+def test_actions_before_the_choice_are_ignored(task):
+    """The body cannot carry the answer: whatever a policy does during cue and delay, it stays home."""
+    env = make_memory_env(task)
+    observation, _ = env.reset(seed=0)
+    start = observation["agent_pos"].copy()
+    push = np.array([1, 1, 0, 0, 0, 0, 1], dtype=np.float32)
+    for _ in range(env.unwrapped.choice_start):
+        observation, _, terminated, _, _ = env.step(push)
+        assert not terminated
+    assert np.array_equal(observation["agent_pos"], start)
+    observation, *_ = env.step(push)  # the choice phase: now it moves
+    assert not np.array_equal(observation["agent_pos"], start)
+
+
+def test_pushbuttons_progress_is_invisible_after_each_press():
+    """After every press the agent is home, open and held for hold_steps: the frames, states and expert
+    actions of those no-op phases equal the episode's first frame, whatever the progress."""
+    env = make_memory_env("PushButtons")
+    for seed in range(3):
+        observation, _ = env.reset(seed=seed)
+        task = env.unwrapped
+        first = observation
+        holds = 0
+        while not task.success:
+            pressed = task.pressed
+            observation, _, terminated, truncated, _ = env.step(task.expert_action())
+            assert not truncated
+            if task.pressed > pressed and not task.success:
+                holds += 1
+                for _ in range(task.hold_steps):
+                    assert np.array_equal(observation["pixels"], first["pixels"])
+                    assert np.array_equal(observation["agent_pos"], first["agent_pos"])
+                    action = task.expert_action()
+                    assert not action.any()  # the expert's no-op: identical whatever the progress
+                    observation, *_ = env.step(np.ones(7, dtype=np.float32))  # ignored
+        assert holds == task.num_buttons - 1
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))
@@ -87,7 +127,8 @@ def test_gym_registration_and_spaces():
     assert observation["pixels"].shape == (64, 64, 3) and observation["pixels"].dtype == np.uint8
     assert observation["agent_pos"].shape == (8,) and info == {"is_success": False}
     assert env.action_space.shape == (7,) and env.unwrapped.num_cubes == 9
-    assert env.spec.max_episode_steps == 40
+    assert env.spec.max_episode_steps == 4 + 8 + 32
+    assert make_memory_env("ShellGame", delay_steps=24).spec.max_episode_steps == 4 + 24 + 32
     with pytest.raises(ValueError, match="Unknown memory-suite task"):
         make_memory_env("ShellGames")
 
@@ -110,8 +151,8 @@ def test_env_config_makes_vector_envs_with_task_descriptions():
 
 
 def test_recorder_writes_a_loadable_deterministic_dataset(tmp_path):
-    a = record("ShellGame", 3, tmp_path / "a", seed=5, image_size=48, progress=False)
-    b = record("ShellGame", 3, tmp_path / "b", seed=5, image_size=48, progress=False)
+    a = record("ShellGame", 3, tmp_path / "a", seed=5, settings=SuiteSettings(image_size=48), progress=False)
+    b = record("ShellGame", 3, tmp_path / "b", seed=5, settings=SuiteSettings(image_size=48), progress=False)
     assert a.meta.total_episodes == 3 and a.meta.fps == 10
     dataset = LeRobotDataset(
         a.repo_id,

@@ -239,7 +239,7 @@ def test_window_loss_equals_sequential_single_frame_steps():
     mask = batch["observation.language.attention_mask"].repeat_interleave(W, 0)
     p, c = model.cognition(images.flatten(0, 1), tokens, mask)
     p, c = p.unflatten(0, (B, W)), c.unflatten(0, (B, W))
-    t = policy._window_timesteps(batch)
+    t = policy._memory_timesteps(policy._frame_index(batch, None))
     valid = ~batch[f"{IMAGE_KEY}_is_pad"]
     chunks = batch["action"][:, policy._chunk_index]
     pad = batch["action_is_pad"][:, policy._chunk_index]
@@ -286,16 +286,28 @@ def test_padded_slots_never_reach_the_vlm():
 
 def test_window_timesteps_use_the_absolute_episode_position():
     policy = make_policy(memory_window=3, n_action_steps=2)  # stride 2, fps 10
-    batch = {"timestamp": torch.tensor([0.4, 1.0])}  # frames 4 and 10
+    expected = torch.tensor([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]])  # frames 4 and 10
+    from_time = policy._frame_index({"timestamp": torch.tensor([0.4, 1.0])}, None)
+    torch.testing.assert_close(policy._memory_timesteps(from_time), expected)
+    # With the dataset's episodes the frame index is the global index minus the episode's first one,
+    # whatever the timestamps say (some datasets do not restart them per episode).
+    policy.set_episodes([0, 1], [0, 30], [30, 20])
+    batch = {
+        "index": torch.tensor([4, 40]),
+        "episode_index": torch.tensor([0, 1]),
+        "timestamp": torch.tensor([9.9, 9.9]),
+    }
     torch.testing.assert_close(
-        policy._window_timesteps(batch), torch.tensor([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]])
+        policy._memory_timesteps(policy._frame_index(batch, policy._episode_rows(batch))), expected
     )
+    with pytest.raises(KeyError, match="episode_index 7"):
+        policy._episode_rows({"index": torch.tensor([4]), "episode_index": torch.tensor([7])})
 
 
 def test_wrong_window_length_is_reported():
     policy = make_policy(memory_window=4)
     batch = prepared(policy, training_batch(make_config(memory_window=3)))
-    with pytest.raises(ValueError, match="memory_window is 4"):
+    with pytest.raises(ValueError, match="memory_window 4"):
         policy.forward(batch)
 
 

@@ -5,20 +5,25 @@
 import gymnasium as gym
 
 from .env_config import MemorySuiteEnv, make_memory_env
-from .tasks import TASKS, MemoryTask, PushButtons, RememberColor, ShellGame
+from .tasks import DEFAULTS, TASKS, MemoryTask, PushButtons, RememberColor, ShellGame, SuiteSettings
 
 for _name, (_cls, _kwargs) in TASKS.items():
     if f"MemorySuite/{_name}-v0" not in gym.registry:
         gym.register(
-            id=f"MemorySuite/{_name}-v0", entry_point=_cls, kwargs=_kwargs, max_episode_steps=_cls.max_steps
+            id=f"MemorySuite/{_name}-v0",
+            entry_point=_cls,
+            kwargs=_kwargs,
+            max_episode_steps=_cls.time_limit(DEFAULTS),
         )
 
 __all__ = [
+    "DEFAULTS",
     "TASKS",
     "MemorySuiteEnv",
     "MemoryTask",
     "PushButtons",
     "RememberColor",
     "ShellGame",
+    "SuiteSettings",
     "make_memory_env",
 ]

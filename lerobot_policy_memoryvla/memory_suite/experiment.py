@@ -8,6 +8,7 @@ gymnasium env, exactly as a user would from the shell.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import subprocess
@@ -15,6 +16,8 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from .tasks import DEFAULTS, SuiteSettings
 
 BIN = Path(sys.executable).parent
 OFFLINE_ENV = {
@@ -38,6 +41,26 @@ class Clock:
         print(f"[{self.elapsed():6.0f} s] {message}", flush=True)
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate, in percent."""
+    if n == 0:
+        return 0.0, 100.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100 * max(0.0, centre - half), 100 * min(1.0, centre + half)
+
+
+def check_no_chunk_leak(suite: SuiteSettings, chunk_size: int) -> None:
+    """A chunk planned at the cue's last frame must end before the choice; otherwise a policy without memory
+    could execute, in the choice phase, actions it planned while it saw the answer."""
+    if suite.delay_steps < chunk_size - 1:
+        raise ValueError(
+            f"delay_steps={suite.delay_steps} < chunk_size - 1 = {chunk_size - 1}: an action chunk planned while "
+            "the cue was visible would reach into the choice phase. Lengthen the delay or shorten the chunk."
+        )
+
+
 @dataclass
 class TrainSettings:
     """lerobot-train settings of the tiny preset on a memory-suite dataset (CPU)."""
@@ -45,14 +68,19 @@ class TrainSettings:
     steps: int = 2000
     batch_size: int = 16
     lr: float = 1e-3
+    # The bank of a training sample: 4 burn-in + 3 window frames, 4 steps apart, reach 24 steps back, past the
+    # cue (steps 0-3) from every frame of the choice phase (steps 12 to about 22 with the default delay).
     memory_window: int = 3
+    memory_burn_in: int = 4
     n_action_steps: int = 4
     chunk_size: int = 8
     num_workers: int = 2
     seed: int = 1000
     # The paper's photometric/crop augmentation targets camera images; on the clean synthetic renders it
-    # only slows learning down (100% vs ~84% ShellGame success at 2000 steps in our runs).
-    policy_overrides: dict[str, str] = field(default_factory=lambda: {"augment_images": "false"})
+    # only slows learning down at this size and step count. gripper_index: the suite's 7-D arm actions.
+    policy_overrides: dict[str, str] = field(
+        default_factory=lambda: {"augment_images": "false", "gripper_index": "6"}
+    )
 
     def arguments(self) -> list[str]:
         policy = {
@@ -60,6 +88,7 @@ class TrainSettings:
             "preset": "tiny",
             "device": "cpu",
             "memory_window": self.memory_window,
+            "memory_burn_in": self.memory_burn_in,
             "n_action_steps": self.n_action_steps,
             "chunk_size": self.chunk_size,
             "optimizer_lr": self.lr,
@@ -115,11 +144,12 @@ def evaluate(
     clock: Clock,
     episodes: int = 100,
     batch_size: int = 10,
-    image_size: int = 64,
+    suite: SuiteSettings = DEFAULTS,
     seed: int = 100_000,
-    env_overrides: dict[str, str] | None = None,
+    policy_overrides: dict[str, str] | None = None,
 ) -> dict:
-    """lerobot-eval in the memory-suite env; returns eval_info.json's ``overall`` block.
+    """lerobot-eval in the memory-suite env with the ``suite`` settings the demonstrations were recorded
+    with; returns eval_info.json's ``overall`` block (``policy_overrides``: e.g. another n_action_steps).
 
     The evaluation seeds start far from the recorder's, so no evaluated episode was demonstrated.
     """
@@ -127,10 +157,10 @@ def evaluate(
         str(BIN / "lerobot-eval"),
         f"--policy.path={checkpoint}",
         "--policy.device=cpu",
+        *[f"--policy.{k}={v}" for k, v in (policy_overrides or {}).items()],
         "--env.type=memory_suite",
         f"--env.task={task}",
-        f"--env.image_size={image_size}",
-        *[f"--env.{k}={v}" for k, v in (env_overrides or {}).items()],
+        *[f"--env.{k}={v}" for k, v in suite.task_kwargs().items()],
         f"--eval.n_episodes={episodes}",
         f"--eval.batch_size={batch_size}",
         "--eval.use_async_envs=false",

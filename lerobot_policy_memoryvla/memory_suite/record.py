@@ -16,7 +16,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 from tqdm import tqdm
 
 from .env_config import make_memory_env
-from .tasks import TASKS
+from .tasks import DEFAULTS, TASKS, SuiteSettings
 
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper_left", "gripper_right"]
@@ -41,25 +41,24 @@ def record(
     root: str | Path,
     repo_id: str | None = None,
     seed: int = 0,
-    image_size: int = 96,
-    cue_steps: int = 4,
-    delay_steps: int = 4,
+    settings: SuiteSettings = DEFAULTS,
     use_videos: bool = True,
     progress: bool = True,
 ) -> LeRobotDataset:
     """Record ``episodes`` successful expert episodes (seeds ``seed``, ``seed + 1``, ...; failed expert
-    episodes are skipped, so the result is deterministic for a seed)."""
+    episodes are skipped, so the result is deterministic for a seed) with the suite ``settings``, which
+    the env that evaluates the trained policy must use too."""
     # Quiet encoders: SVT-AV1 and FFmpeg would print a banner for every episode. LeRobot restores
     # FFmpeg's native logger after each encode, so its threshold is raised too.
     os.environ.setdefault("SVT_LOG", "1")
     av.logging.set_level(av.logging.ERROR)
     av.logging.set_libav_level(av.logging.ERROR)
     datasets.disable_progress_bars()
-    env = make_memory_env(task, image_size=image_size, cue_steps=cue_steps, delay_steps=delay_steps)
+    env = make_memory_env(task, **settings.task_kwargs())
     dataset = LeRobotDataset.create(
         repo_id or f"local/memory_suite_{task.lower().replace('-', '_')}",
         fps=env.metadata["render_fps"],
-        features=dataset_features(image_size, use_videos),
+        features=dataset_features(settings.image_size, use_videos),
         root=root,
         robot_type="memory_suite",
         use_videos=use_videos,
@@ -104,9 +103,8 @@ def main(argv: list[str] | None = None) -> None:
     rec.add_argument("--root", required=True, help="dataset directory (must not exist)")
     rec.add_argument("--repo-id", default=None, help="dataset name (default local/memory_suite_<task>)")
     rec.add_argument("--seed", type=int, default=0)
-    rec.add_argument("--image-size", type=int, default=96)
-    rec.add_argument("--cue-steps", type=int, default=4)
-    rec.add_argument("--delay-steps", type=int, default=4)
+    for name, value in DEFAULTS.task_kwargs().items():
+        rec.add_argument(f"--{name.replace('_', '-')}", type=int, default=value)
     rec.add_argument("--no-videos", action="store_true", help="store PNG frames instead of videos")
     args = parser.parse_args(argv)
     dataset = record(
@@ -115,9 +113,7 @@ def main(argv: list[str] | None = None) -> None:
         args.root,
         repo_id=args.repo_id,
         seed=args.seed,
-        image_size=args.image_size,
-        cue_steps=args.cue_steps,
-        delay_steps=args.delay_steps,
+        settings=SuiteSettings(**{name: getattr(args, name) for name in DEFAULTS.task_kwargs()}),
         use_videos=not args.no_videos,
     )
     print(

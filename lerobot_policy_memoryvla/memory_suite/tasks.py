@@ -7,12 +7,19 @@ rotations are unused and ignored), the gripper closes when action[6] > 0.5. Obse
 (eef xyz, eef rotation, two gripper fingers); the state never reveals the hidden cue.
 
 * ShellGame: a ball is shown under one of 3 cups, the cups close; touch (reach) the cup that holds it.
-* PushButtons: press (close the gripper on) N coloured buttons in the instructed order, returning home
-  after each press; a pressed button looks exactly like an unpressed one.
+* PushButtons: press (close the gripper on) N coloured buttons in the instructed order; after each press
+  the agent is put back home and held there; a pressed button looks exactly like an unpressed one.
 * RememberColor-{3,5,9}: a cube is shown, then hidden; later 3/5/9 cubes appear on an arc around the
   agent; touch (reach) the one of the colour shown.
 
 Touching the wrong object ends the episode as a failure.
+
+Only memory can solve them, also for policies that execute action chunks: before the choice (during the cue
+and the delay) and for ``hold_steps`` after each button press the agent is held where it is and its actions
+are ignored (no-op phases), so neither its body nor a chunk planned while the cue was visible can carry
+the answer. A chunk of C actions planned at the cue's last frame ends before the choice when
+``delay_steps >= C - 1`` (the experiments check this against the policy's chunk size). The settings every
+piece of the suite shares (tasks, recorder, env config, experiments) live in one place: ``SuiteSettings``.
 
 Each task has a scripted expert (``expert_action``) with small noise and a cue-blind variant of it
 (``expert_action(blind=True)``), which plays like the expert but guesses whatever it could only know
@@ -20,6 +27,8 @@ from history: it is the reference "policy that ignores history" and performs at 
 """
 
 from __future__ import annotations
+
+from dataclasses import asdict, dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -41,6 +50,24 @@ COLORS = {
     "purple": (110, 40, 150),
     "white": (255, 255, 255),
 }
+
+
+@dataclass(frozen=True)
+class SuiteSettings:
+    """image_size: side of the rendered frame; cue_steps: steps the cue is shown; delay_steps: steps between
+    the cue and the choice (no-op); hold_steps: no-op steps at home after each PushButtons press."""
+
+    image_size: int = 64
+    cue_steps: int = 4
+    delay_steps: int = 8
+    hold_steps: int = 8
+
+    def task_kwargs(self) -> dict[str, int]:
+        return asdict(self)
+
+
+DEFAULTS = SuiteSettings()
+
 # Button slots on a jittered 3x3 grid in the far half of the table.
 GRID = np.array([(x, y) for y in (0.65, 0.3, -0.05) for x in (-0.6, 0.0, 0.6)])
 
@@ -49,24 +76,29 @@ class MemoryTask(gym.Env):
     """Shared agent, rendering, expert and bookkeeping; subclasses define the layout and the rules."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
-    max_steps = 40
+    max_steps = 100  # the step limit (choice tasks: counted from the choice, see time_limit)
     touch_radius = 0.1  # an object counts as touched when the agent's centre is this close to its centre
     touch_by_contact = True  # reaching an object touches it; False: the gripper must close on it
 
     def __init__(
         self,
-        image_size: int = 96,
-        cue_steps: int = 4,
-        delay_steps: int = 4,
+        image_size: int = DEFAULTS.image_size,
+        cue_steps: int = DEFAULTS.cue_steps,
+        delay_steps: int = DEFAULTS.delay_steps,
+        hold_steps: int = DEFAULTS.hold_steps,
         expert_noise: float = 0.05,
         render_mode: str = "rgb_array",
     ):
         if render_mode != "rgb_array":
             raise ValueError(f"Only render_mode='rgb_array' is supported, got {render_mode!r}.")
-        if cue_steps < 1 or delay_steps < 0:
-            raise ValueError(f"Need cue_steps >= 1 and delay_steps >= 0, got {cue_steps} and {delay_steps}.")
+        if cue_steps < 1 or delay_steps < 0 or hold_steps < 0:
+            raise ValueError(
+                f"Need cue_steps >= 1, delay_steps >= 0 and hold_steps >= 0, got {cue_steps}, {delay_steps} "
+                f"and {hold_steps}."
+            )
         self.render_mode = render_mode
         self.image_size, self.cue_steps, self.delay_steps = image_size, cue_steps, delay_steps
+        self.hold_steps = hold_steps
         self.expert_noise = expert_noise
         self.observation_space = spaces.Dict(
             {
@@ -78,12 +110,19 @@ class MemoryTask(gym.Env):
 
     # Episode bookkeeping ------------------------------------------------------------------------------
 
+    @classmethod
+    def time_limit(cls, settings: SuiteSettings) -> int:
+        """Steps per episode under ``settings``."""
+        return cls.max_steps
+
     @property
     def choice_start(self) -> int:
         """First step at which the hidden information matters (cue and delay are over)."""
         return self.cue_steps + self.delay_steps
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """``options={"answer": i}`` fixes the hidden answer of a choice task (everything else stays as
+        the seed draws it): how the tests check that nothing but the cue shows it."""
         super().reset(seed=seed)
         self.step_count = 0
         self.agent = AGENT_START.copy()
@@ -92,12 +131,19 @@ class MemoryTask(gym.Env):
         self.expert_rng = np.random.default_rng(self.np_random.integers(2**32))
         self._blind_guess = None
         self._setup()
+        if options and "answer" in options:
+            self._force_answer(int(options["answer"]))
         return self._observation(), {"is_success": False}
+
+    def frozen(self) -> bool:
+        """Whether this step is a no-op phase: the agent stays where it is whatever the action."""
+        return False
 
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
-        self.agent = np.clip(self.agent + STEP_SIZE * action[:2], -1.0, 1.0)
-        self.gripper = float(action[6] > 0.5)
+        if not self.frozen():
+            self.agent = np.clip(self.agent + STEP_SIZE * action[:2], -1.0, 1.0)
+            self.gripper = float(action[6] > 0.5)
         terminated = (self.touch_by_contact or bool(self.gripper)) and self._touch()
         self.step_count += 1
         return self._observation(), float(self.success), terminated, False, {"is_success": self.success}
@@ -149,6 +195,8 @@ class MemoryTask(gym.Env):
     def expert_action(self, blind: bool = False) -> np.ndarray:
         """A noisy scripted demonstration step; ``blind`` hides the history-only information from it."""
         action = np.zeros(7, dtype=np.float32)
+        if self.frozen():  # no-op phase: the same (zero) action whatever the hidden answer
+            return action
         target = self._expert_target(blind)
         if target is None:  # wait (holding still up to the noise)
             action[:2] = self.expert_rng.normal(0.0, self.expert_noise / 2, 2)
@@ -170,6 +218,9 @@ class MemoryTask(gym.Env):
     def _setup(self) -> None:
         raise NotImplementedError
 
+    def _force_answer(self, answer: int) -> None:
+        raise ValueError(f"{type(self).__name__} has no answer to fix in reset(options=...).")
+
     def _draw_objects(self, draw) -> None:
         raise NotImplementedError
 
@@ -187,6 +238,19 @@ class ChoiceTask(MemoryTask):
 
     options: np.ndarray
     answer: int
+    max_steps = 32  # after the cue and the delay
+
+    @classmethod
+    def time_limit(cls, settings: SuiteSettings) -> int:
+        return settings.cue_steps + settings.delay_steps + cls.max_steps
+
+    def frozen(self) -> bool:
+        return self.step_count < self.choice_start
+
+    def _force_answer(self, answer: int) -> None:
+        if not 0 <= answer < len(self.options):
+            raise ValueError(f"answer must be in [0, {len(self.options)}), got {answer}.")
+        self.answer = answer
 
     def _touch(self):
         if self.step_count < self.choice_start:
@@ -263,7 +327,6 @@ class RememberColor(ChoiceTask):
 class PushButtons(MemoryTask):
     """N buttons to press in the instructed order, going back home after every press."""
 
-    max_steps = 100
     touch_by_contact = False  # the agent passes over buttons; closing the gripper presses
 
     def __init__(self, num_buttons: int = 3, **kwargs):
@@ -278,6 +341,9 @@ class PushButtons(MemoryTask):
     def choice_start(self) -> int:
         return 0  # the order is in the instruction; what must be remembered is the progress
 
+    def frozen(self) -> bool:
+        return self.step_count < self.hold_until
+
     def _setup(self):
         names = list(COLORS)
         self.colors = [names[i] for i in self.np_random.choice(len(names), self.num_buttons, replace=False)]
@@ -285,7 +351,7 @@ class PushButtons(MemoryTask):
         self.buttons = GRID[slots] + self.np_random.uniform(-0.05, 0.05, size=(self.num_buttons, 2))
         self.order = [int(i) for i in self.np_random.permutation(self.num_buttons)]
         self.pressed = 0
-        self.returning = False
+        self.hold_until = 0  # first step after the no-op phase that follows a press
         ordered = [self.colors[i] for i in self.order]
         self.instruction = f"press the {', '.join(ordered[:-1])} and {ordered[-1]} buttons in this order"
 
@@ -300,18 +366,16 @@ class PushButtons(MemoryTask):
         if button != self.order[self.pressed]:
             return True  # wrong button: failure
         self.pressed += 1
-        self.returning = True
         self.success = self.pressed == self.num_buttons
+        # Back home, open, held there: from then on the scene is the one at the start of the episode.
+        self.agent, self.gripper = AGENT_START.copy(), 0.0
+        self.hold_until = self.step_count + 1 + self.hold_steps
+        self._blind_guess = None
         return self.success
 
     def _expert_target(self, blind):
-        if self.returning:
-            if np.linalg.norm(self.agent - AGENT_START) < STEP_SIZE / 2:
-                self.returning = False
-            else:
-                return AGENT_START
         if blind:
-            if self._blind_guess is None or np.linalg.norm(self.agent - AGENT_START) < STEP_SIZE / 2:
+            if self._blind_guess is None:
                 self._blind_guess = int(self.expert_rng.integers(self.num_buttons))  # guess the progress
             return self.buttons[self.order[self._blind_guess]]
         return self.buttons[self.order[self.pressed]]

@@ -1,0 +1,240 @@
+"""Training what the authors train: frame weighting, VLM passes, burn-in banks, the authors' sampler,
+neutral-action padding, per-frame augmentation and the warnings about inconsistent settings."""
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import IMAGE_KEY, make_config, make_policy, prepared, processors, training_batch
+from lerobot_policy_memoryvla.modeling_memoryvla import augment_windows, frame_loss_weights
+
+
+def total_weights(length: int, offsets: list[int], mean_length: float | None = None) -> np.ndarray:
+    """Sum, over every window a uniform frame sampler can draw from one episode, of each frame's weight."""
+    ends = torch.arange(length, dtype=torch.float64)  # every frame once: the sampler's expectation
+    weights = frame_loss_weights(ends, torch.full_like(ends, length), offsets, mean_length)  # [n, S]
+    total = np.zeros(length)
+    frames = (ends[:, None] + torch.tensor(offsets, dtype=torch.float64)).long()  # [n, S]
+    np.add.at(total, frames[frames >= 0].numpy(), weights[frames >= 0].double().numpy())
+    return total
+
+
+@pytest.mark.parametrize("stride", [1, 8])
+@pytest.mark.parametrize("length", [40, 77, 130, 301, 520])
+def test_every_frame_carries_the_same_expected_weight(length, stride):
+    offsets = make_config(memory_window=16, n_action_steps=8, memory_stride=stride).window_offsets
+    total = total_weights(length, offsets)
+    assert total.max() / total.min() <= 1.1, (total.min(), total.max())
+    np.testing.assert_allclose(total, 1.0, rtol=1e-6)  # exactly 1 per frame
+    # A sample's weights sum to 1 on average: the loss keeps the scale of one frame's loss.
+    ends = torch.arange(length, dtype=torch.float64)
+    per_sample = frame_loss_weights(ends, torch.full_like(ends, length), offsets).sum(1)
+    assert abs(float(per_sample.mean()) - 1.0) < 1e-6
+
+
+def test_episode_weighting_gives_every_episode_the_same_total():
+    offsets = make_config(memory_window=16, n_action_steps=8).window_offsets
+    lengths = [40, 130, 520]
+    mean = float(np.mean(lengths))
+    totals = [total_weights(n, offsets, mean).sum() for n in lengths]
+    np.testing.assert_allclose(totals, mean, rtol=1e-6)
+    for n in lengths:  # and within an episode every frame alike
+        episode = total_weights(n, offsets, mean)
+        assert episode.max() / episode.min() <= 1.0 + 1e-6
+
+
+def test_last_frame_loss_needs_no_weights():
+    ends = torch.arange(50, dtype=torch.float64)
+    weights = frame_loss_weights(ends, torch.full_like(ends, 50), [0])
+    assert torch.equal(weights, torch.ones(50, 1))
+
+
+def window_draws(policy, B, S, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    R, T, A = policy.config.repeated_diffusion_steps, policy.config.chunk_size, policy.config.action_dim
+    return {
+        "noise": torch.randn(R, B * S, T, A, generator=g),
+        "timesteps": torch.randint(0, 100, (R, B * S), generator=g),
+        "drop": torch.zeros(R, B * S, dtype=torch.bool),
+    }
+
+
+def with_episodes(policy, batch, frames, lengths):
+    """Puts samples at frames ``frames`` of episodes of ``lengths`` frames (one episode per row)."""
+    B = len(frames)
+    starts = np.cumsum([0, *lengths[:-1]])
+    policy.set_episodes(list(range(B)), starts.tolist(), lengths)
+    batch["episode_index"] = torch.arange(B)
+    batch["index"] = torch.tensor(starts) + torch.tensor(frames)
+    return batch
+
+
+def test_forward_weights_each_supervised_frame_by_its_window_count():
+    policy = make_policy(memory_window=4, augment_images=False).eval()  # stride 4
+    B, W = 2, 4
+    batch = prepared(policy, training_batch(policy.config, batch_size=B))
+    batch = with_episodes(policy, batch, frames=[12, 30], lengths=[40, 33])
+    draws = window_draws(policy, B, W)
+    loss, _ = policy.forward(batch, **draws)
+    frame = policy._frame_index(batch, policy._episode_rows(batch))
+    p, c = policy._encode_frames(batch[IMAGE_KEY], torch.ones(B, W, dtype=torch.bool), batch)
+    t = policy._memory_timesteps(frame)
+    chunks = batch["action"][:, policy._chunk_index]
+    pad = batch["action_is_pad"][:, policy._chunk_index]
+    per_frame = policy.model.window_loss(
+        p, c, t, torch.ones(B, W, dtype=torch.bool), chunks, pad, [0, 1, 2, 3], **draws
+    )
+    # Row 0 (frame 12 of 40): every window frame is mid-episode, supervised by 4 windows: 1/4 each.
+    # Row 1 (frame 30 of 33): frames 18, 22, 26, 30 are supervised by 4, 3, 2, 1 windows.
+    weights = torch.tensor([[1 / 4] * 4, [1 / 4, 1 / 3, 1 / 2, 1.0]])
+    torch.testing.assert_close(loss, (per_frame * weights).sum(1).mean(), rtol=1e-5, atol=1e-6)
+
+
+def test_without_the_episodes_the_window_mean_is_used_with_a_warning(caplog):
+    policy = make_policy(memory_window=4, augment_images=False).eval()
+    batch = prepared(policy, training_batch(policy.config, batch_size=2))
+    with caplog.at_level(logging.WARNING):
+        policy.forward(batch)
+        policy.forward(batch)
+    assert sum("set_episodes" in r.message for r in caplog.records) == 1
+
+
+def count_vlm_frames(policy):
+    calls = []
+    forward = policy.model.cognition.forward
+
+    def counting(images, *args):
+        calls.append((images.shape[0], torch.is_grad_enabled()))
+        return forward(images, *args)
+
+    policy.model.cognition.forward = counting
+    return calls
+
+
+def test_burn_in_frames_reach_the_vlm_without_gradients_and_padding_never():
+    policy = make_policy(memory_window=3, memory_burn_in=4, augment_images=False)
+    calls = count_vlm_frames(policy)
+    raw = training_batch(make_config(memory_window=7), batch_size=3)  # 4 burn-in + 3 window slots
+    batch = prepared(policy, raw)
+    pad = torch.zeros(3, 7, dtype=torch.bool)
+    pad[1, :3] = True  # row 1: 3 padded burn-in slots
+    pad[2, :5] = True  # row 2: the whole burn-in and the first window slot
+    batch[f"{IMAGE_KEY}_is_pad"] = pad
+    loss, info = policy.forward(batch)
+    assert calls == [(4 + 1 + 0, False), (3 + 3 + 2, True)]  # burn-in (no grad), then the window
+    assert info["vlm_frames"] == 13 == int((~pad).sum())
+    loss.backward()
+
+
+def test_burn_in_bank_consolidates_like_inference_and_feeds_the_window():
+    """Training with a burn-in reads what H + W successive memory steps (the inference memory step) read:
+    with H + W > L the bank overflows and merges before the window's frames read it."""
+    L, H, W = 4, 5, 3
+    policy = make_policy(memory_window=W, memory_burn_in=H, memory_length=L, augment_images=False).eval()
+    B = 2
+    batch = prepared(policy, training_batch(make_config(memory_window=H + W), batch_size=B))
+    batch = with_episodes(policy, batch, frames=[40, 45], lengths=[60, 60])
+    draws = window_draws(policy, B, W)
+    loss, _ = policy.forward(batch, **draws)
+
+    valid = torch.ones(B, H + W, dtype=torch.bool)
+    p, c = policy._encode_frames(batch[IMAGE_KEY], valid, batch)
+    frame = policy._frame_index(batch, policy._episode_rows(batch))
+    t = policy._memory_timesteps(frame)
+    memory, expert = policy.model.memory, policy.model.action_expert
+    state = memory.empty_state(B)
+    R = policy.config.repeated_diffusion_steps
+    chunks = batch["action"][:, policy._chunk_index]
+    pad = batch["action_is_pad"][:, policy._chunk_index]
+    losses = []
+    for k in range(H + W):
+        if k == H:  # the bank the window starts from: full, and older than the last L frames (merged)
+            assert bool(state.perceptual.valid.all())
+            assert bool((state.perceptual.timesteps[:, 0] == t[:, 0]).all())  # the first entry survived
+        p_k, c_k, state = memory(state, p[:, k], c[:, k], t[:, k])
+        if k >= H:
+            draw = {n: d.view(R, B, W, *d.shape[2:])[:, :, k - H] for n, d in draws.items()}
+            losses.append(expert.loss(p_k, c_k, chunks[:, k - H], pad[:, k - H], **draw))
+    weights = policy._loss_weights(frame, policy._episode_rows(batch), torch.ones(B, W, dtype=torch.bool))
+    torch.testing.assert_close(loss, (torch.stack(losses, 1) * weights).sum(1).mean(), rtol=1e-5, atol=1e-6)
+
+
+def test_burn_in_offsets_and_delta_indices():
+    config = make_config(memory_window=3, n_action_steps=4, memory_burn_in=2, memory_burn_in_stride=10)
+    assert config.window_offsets == [-8, -4, 0]
+    assert config.burn_in_offsets == [-28, -18]
+    assert config.observation_delta_indices == [-28, -18, -8, -4, 0]
+    assert make_config(memory_window=3, memory_burn_in=2).burn_in_offsets == [-16, -12]  # default stride
+    with pytest.raises(ValueError, match="memory_burn_in"):
+        make_config(memory_burn_in=-1)
+
+
+@pytest.mark.parametrize(
+    ("spacing", "expected"),
+    [
+        ("trailing", [99, 89, 79, 69, 59, 49, 39, 29, 19, 9]),
+        ("leading", [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]),
+    ],
+)
+def test_ddim_timesteps(spacing, expected):
+    policy = make_policy(timestep_spacing=spacing, clip_sample=spacing == "trailing")
+    sampler = policy.model.action_expert.sampler
+    sampler.set_timesteps(10)
+    assert sampler.timesteps.tolist() == expected
+    assert sampler.config.clip_sample == (spacing == "trailing")
+    chunk = policy.predict_action_chunk(
+        prepared(policy, {IMAGE_KEY: torch.rand(1, 3, 64, 64), "task": ["x"]})
+    )
+    assert torch.isfinite(chunk).all()
+    with pytest.raises(ValueError, match="timestep_spacing"):
+        make_config(timestep_spacing="linspace")
+
+
+def test_neutral_padding_fills_past_the_end_and_is_supervised():
+    config = make_config(gripper_index=6, action_padding="neutral")
+    pre, _ = processors(config)
+    assert "memoryvla_neutral_action_padding" in [type(s)._registry_name for s in pre.steps]
+    raw = training_batch(config, batch_size=2)
+    raw["action_is_pad"][0, -3:] = True
+    out = pre(raw)
+    actions, pad = out["action"], out["action_is_pad"]
+    # The stats map [-1, 1] to [-1, 1]: normalised neutral motion is 0; the gripper keeps its value.
+    assert torch.equal(actions[0, -3:, :6], torch.zeros(3, 6))
+    torch.testing.assert_close(actions[0, -3:, 6], raw["action"][0, -3:, 6].clamp(-1, 1))
+    torch.testing.assert_close(actions[1], raw["action"][1].clamp(-1, 1))
+    # "neutral" supervises every step, padded or not (the loss ignores the pad flags); "mask" leaves the
+    # padded ones out of the loss (they still enter the DiT as noisy inputs).
+    unflagged = {**out, "action_is_pad": torch.zeros_like(pad)}
+    for mode, ignores_flags in (("neutral", True), ("mask", False)):
+        policy = make_policy(gripper_index=6, action_padding=mode, augment_images=False).eval()
+        draws = window_draws(policy, 2, 4)
+        flagged_loss = policy.forward(dict(out), **draws)[0]
+        unflagged_loss = policy.forward(dict(unflagged), **draws)[0]
+        assert bool(torch.isclose(flagged_loss, unflagged_loss)) == ignores_flags, mode
+
+
+def test_per_frame_augmentation_draws_for_every_frame():
+    frame = torch.rand(3, 32, 32)
+    windows = torch.stack([frame, frame, frame])[None]  # [1, 3, 3, 32, 32]
+    torch.manual_seed(0)
+    per_window = augment_windows(windows, "window")
+    torch.manual_seed(0)
+    per_frame = augment_windows(windows, "frame")
+    torch.testing.assert_close(per_window[:, 0], per_window[:, 2])
+    assert not torch.allclose(per_frame[:, 0], per_frame[:, 1])
+    assert per_frame.shape == windows.shape and per_frame.min() >= 0 and per_frame.max() <= 1
+
+
+def test_inconsistent_settings_are_named_in_warnings(caplog):
+    with caplog.at_level(logging.WARNING):
+        make_policy(n_action_steps=4, memory_stride=8)
+    assert any("memory_stride=8" in r.message and "every 4 frames" in r.message for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        make_policy(action_ensemble=True, memory_stride=1, gripper_index=6)
+    assert not caplog.records  # the ensemble calls every frame: stride 1 is consistent
+    with caplog.at_level(logging.WARNING):
+        make_policy()
+    assert any("gripper_index" in r.message for r in caplog.records)
