@@ -35,8 +35,8 @@ VARIANTS: dict[str, dict[str, str]] = {
     "memory: none": {"memory_type": "none"},
     "fusion: add": {"memory_fusion": "add"},
     "timestep encoding: off": {"memory_timestep_encoding": "false"},
-    # An episode makes ~6 model calls, so at inference a bank of L=2 consolidates before the decision; in
-    # training the 4 burn-in + 3 window frames overflow it too.
+    # An episode makes ~5 model calls, so at inference a bank of L=2 consolidates before the decision; the
+    # training windows of 3 frames never read a consolidated bank (benchmarks/burn_in.py trains with one).
     "L=2, consolidation: merge": {"memory_length": "2"},
     "L=2, consolidation: fifo": {"memory_length": "2", "memory_consolidation": "fifo"},
 }

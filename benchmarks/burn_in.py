@@ -1,21 +1,24 @@
-"""Training banks that consolidate: history windows alone against a burn-in, on an episode longer than L calls.
+"""Training banks that consolidate: history windows alone against a burn-in, with a bank shorter than the
+episode's model calls.
 
-ShellGame with a long delay (cue 4 steps, delay 24: the choice starts at step 28, the model is called every
-4 steps, an episode makes about 10 calls) and a bank of L=4 entries, so at inference the bank overflows
-and merges several times before the decision. Both variants train the tiny preset with the same windows
-(4 frames at stride 4), steps and batch:
+ShellGame with a delay of 12 steps (cue 4 steps: the choice starts at step 16; the model is called every 4
+steps, about 8 calls per episode) and a bank of L=2 entries, so at inference the bank has merged the cue
+with the delay frames' entries before the decision (the merge keeps the cue: the delay frames are alike).
+Both variants train the tiny preset with windows of 2 frames 4 steps apart, the same steps and batch:
 
-* "window only": the bank is rebuilt from the 4 window frames, which for a choice frame reach back 12
-  steps, never to the cue, and never overflow: training cannot teach retrieving the cue.
-* "burn-in": 8 older frames at the same stride (``memory_burn_in=8``) first fill the bank without gradients,
-  so the bank holds up to 12 entries' history, reaches the cue, and consolidates as at inference.
+* "window only": the bank is rebuilt from the window alone, which reaches 4 steps back: no choice frame
+  ever reads the cue, and no delay frame that reads it has a chunk (8 actions) reaching the choice. The
+  bank never overflows either: training can teach neither retrieving the cue nor reading a merged bank.
+* "burn-in": 4 older frames at the same stride (``memory_burn_in=4``) first fill the bank without
+  gradients: it reaches 20 steps back, to the cue from the first choice steps, and overflows and merges
+  as at inference.
 
 Each checkpoint is evaluated through lerobot-eval on two evaluation seeds (200 episodes); the table gives
-success with 95% Wilson intervals, and the training time of each.
+success with 95% Wilson intervals and the training time of each.
 
-    python benchmarks/burn_in.py [--steps 2000] [--output outputs/burn_in]
+    python benchmarks/burn_in.py [--steps 3000] [--output outputs/burn_in]
 
-Not part of CI (about 10 and 15 CPU-minutes of training on a 2-core machine).
+Not part of CI (several CPU-minutes of training per variant on a 2-core machine).
 """
 
 from __future__ import annotations
@@ -37,17 +40,18 @@ from lerobot_policy_memoryvla.memory_suite.experiment import (
 from lerobot_policy_memoryvla.memory_suite.record import record
 
 TASK = "ShellGame"
-SUITE = SuiteSettings(delay_steps=24)
-BANK = {"memory_length": "4"}
+SUITE = SuiteSettings(delay_steps=12)
+WINDOW = 2
+BANK = {"memory_length": "2"}
 VARIANTS: dict[str, dict[str, str]] = {
     "window only": {**BANK, "memory_burn_in": "0"},
-    "burn-in (8 frames)": {**BANK, "memory_burn_in": "8"},
+    "burn-in (4 frames)": {**BANK, "memory_burn_in": "4"},
 }
 EVAL_SEEDS = (100_000, 200_000)
 
 
 def main() -> None:
-    defaults = TrainSettings(memory_window=4)
+    defaults = TrainSettings(memory_window=WINDOW)
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -60,7 +64,7 @@ def main() -> None:
     check_no_chunk_leak(SUITE, defaults.chunk_size)
 
     clock = Clock()
-    dataset = args.output / "data_shellgame_delay24"
+    dataset = args.output / "data_shellgame"
     if not dataset.exists():
         clock.log(f"recording {args.episodes} {TASK} episodes (delay {SUITE.delay_steps}) -> {dataset}")
         record(TASK, args.episodes, dataset, repo_id=f"local/{dataset.name}", settings=SUITE)
@@ -71,7 +75,7 @@ def main() -> None:
             continue
         tag = name.split(" ")[0].replace("-", "_")
         settings = TrainSettings(
-            memory_window=4,
+            memory_window=WINDOW,
             steps=args.steps,
             policy_overrides={**defaults.policy_overrides, **overrides},
         )
@@ -103,7 +107,7 @@ def main() -> None:
 
     chance = 100 * make_memory_env(TASK).unwrapped.chance
     lines = [
-        f"{TASK}, cue {SUITE.cue_steps} + delay {SUITE.delay_steps} steps, memory_length 4, window 4 x stride 4, "
+        f"{TASK}, cue {SUITE.cue_steps} + delay {SUITE.delay_steps} steps, memory_length 2, window {WINDOW} x stride 4, "
         f"{args.steps} steps of batch {defaults.batch_size}; chance {chance:.1f}%",
         "",
         "| training | success (95% interval) | episodes | training time |",

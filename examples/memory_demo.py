@@ -32,6 +32,9 @@ from lerobot_policy_memoryvla.memory_suite.record import record
 
 VARIANTS = {"memory": "both", "no memory": "none"}
 EVAL_SEEDS = (100_000, 200_000, 300_000)  # each: other episodes and other diffusion noise
+ENSEMBLE_HORIZON = (
+    5  # the longest action ensemble that the suite's delay keeps from averaging in cue-time chunks
+)
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -123,7 +126,7 @@ def main() -> None:
         raise SystemExit(f"{args.output} exists: remove it or choose another --output")
     settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr)
     suite = DEFAULTS  # the recorder and every evaluation use the same suite settings
-    check_no_chunk_leak(suite, settings.chunk_size)
+    check_no_chunk_leak(suite, settings.chunk_size, ENSEMBLE_HORIZON)
 
     clock = Clock()
     rows = []
@@ -158,7 +161,7 @@ def main() -> None:
         # Chunks and the ensemble are memory too: the no-memory policy must stay at chance with both.
         no_memory = row["no memory"]["checkpoint"]
         for name, overrides in (
-            ("no memory, ensemble", {"action_ensemble": "true"}),
+            ("no memory, ensemble", {"action_ensemble": "true", "ensemble_horizon": str(ENSEMBLE_HORIZON)}),
             ("no memory, whole chunk", {"n_action_steps": str(settings.chunk_size)}),
         ):
             clock.log(f"{task}: lerobot-eval {no_memory} with {overrides}")

@@ -194,7 +194,9 @@ class MemoryVLAConfig(PreTrainedConfig):
             MemoryVLA's perception attention freshly initialised).
         converted_from: set by the converter: which authors' checkpoint these weights came from
             (informational, shown in the model card).
-        gradient_checkpointing: recompute LLM activations in the backward pass to save memory.
+        gradient_checkpointing: recompute the LLM's activations (per decoder layer) in the backward pass to
+            save memory (the paper's setting).
+        vision_gradient_checkpointing: likewise for the ViT blocks of both featurizers.
 
     Perceptual-Cognitive Memory Bank (section 3.3)
         memory_type: "both", "cognitive" (only the cognitive stream has memory), "perceptual" or "none"
@@ -311,6 +313,7 @@ class MemoryVLAConfig(PreTrainedConfig):
     pretrained_action_expert: str | None = None
     converted_from: str | None = None
     gradient_checkpointing: bool = False
+    vision_gradient_checkpointing: bool = False
 
     # Perceptual-Cognitive Memory Bank.
     memory_type: str = "both"

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 from pathlib import Path
 
 import torch
@@ -27,6 +28,7 @@ from torchvision.transforms import RandomResizedCrop
 from .action_expert import ActionExpert
 from .cognition import DinoSigLIPBackbone, VisionLanguageCognition, build_featurizer, build_llm
 from .configuration_memoryvla import MemoryVLAConfig, chunk_index_table
+from .distributed import construction_context, loads_weights_elsewhere, materialise_lazily
 from .ensemble import EnsembleState
 from .hub import checkpoint_file, model_card, read_eval_info
 from .memory import MemoryState, PerceptualCognitiveMemory
@@ -87,6 +89,9 @@ class MemoryVLA(nn.Module):
         llm = build_llm(config.llm_config, config.llm_name_or_path if load else None)
         if config.gradient_checkpointing:
             llm.gradient_checkpointing_enable()
+        if config.vision_gradient_checkpointing:
+            for featurizer in (vision.dino_featurizer, vision.siglip_featurizer):
+                featurizer.set_grad_checkpointing(True)
         self.cognition = VisionLanguageCognition(
             vision, llm, config.perceptual_dim, config.perceptual_squeeze_dim
         )
@@ -230,7 +235,11 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                     "dataset frames between two model calls."
                 )
         self.config = config
-        self.model = MemoryVLA(config, load_pretrained_weights=load_pretrained_weights)
+        # Ranks that get their weights from rank 0 (FSDP, RAM-efficient loading) read none themselves.
+        load_pretrained_weights = load_pretrained_weights and not loads_weights_elsewhere()
+        with construction_context():
+            self.model = MemoryVLA(config, load_pretrained_weights=load_pretrained_weights)
+        materialise_lazily(self.model)
         # [E, 2] (first dataset index, length) per episode index: frame indices and loss weights in training.
         self.register_buffer("_episodes", None, persistent=False)
         self._warned_unweighted = False
@@ -277,6 +286,17 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         # lerobot-train hands the dataset's statistics over and replaces the saved ones with them.
         check_saved_processors(config, resolve, require_action_stats=kwargs.get("dataset_stats") is None)
         return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        if loads_weights_elsewhere():  # FSDP syncs rank 0's weights into this rank's placeholders
+            logging.info(
+                "Local rank %s: weights come from rank 0, %s is not read.",
+                os.environ.get("LOCAL_RANK"),
+                model_file,
+            )
+            return model
+        return super()._load_as_safetensor(model, model_file, map_location, strict)
 
     def _load_starting_points(self) -> None:
         """Initialises a fresh policy from converted checkpoints (``pretrained_vlm``,

@@ -127,7 +127,7 @@ def test_gym_registration_and_spaces():
     assert observation["pixels"].shape == (64, 64, 3) and observation["pixels"].dtype == np.uint8
     assert observation["agent_pos"].shape == (8,) and info == {"is_success": False}
     assert env.action_space.shape == (7,) and env.unwrapped.num_cubes == 9
-    assert env.spec.max_episode_steps == 4 + 8 + 32
+    assert env.spec.max_episode_steps == 4 + 4 + 32
     assert make_memory_env("ShellGame", delay_steps=24).spec.max_episode_steps == 4 + 24 + 32
     with pytest.raises(ValueError, match="Unknown memory-suite task"):
         make_memory_env("ShellGames")
@@ -167,3 +167,17 @@ def test_recorder_writes_a_loadable_deterministic_dataset(tmp_path):
     plain_a = LeRobotDataset(a.repo_id, root=tmp_path / "a")
     for i in (0, len(plain_a) - 1):
         assert np.array_equal(plain_a[i]["action"].numpy(), reloaded_b[i]["action"].numpy())
+
+
+def test_wilson_interval_and_the_chunk_leak_check():
+    from lerobot_policy_memoryvla.memory_suite.experiment import check_no_chunk_leak, wilson_interval
+
+    low, high = wilson_interval(50, 100)
+    assert abs(low - 40.4) < 0.1 and abs(high - 59.6) < 0.1  # the textbook 95% interval of 50/100
+    low, high = wilson_interval(100, 100)
+    assert abs(high - 100.0) < 1e-9 and 96.0 < low < 96.5  # never a zero-width interval at 100%
+    check_no_chunk_leak(SuiteSettings(), chunk_size=8, ensemble_horizon=5)  # the defaults: cue 4, delay 4
+    with pytest.raises(ValueError, match="n_action_steps=8 the chunk planned at step 0"):
+        check_no_chunk_leak(SuiteSettings(delay_steps=3), chunk_size=8)
+    with pytest.raises(ValueError, match="ensemble averages chunks of the last 7 steps"):
+        check_no_chunk_leak(SuiteSettings(), chunk_size=8, ensemble_horizon=7)

@@ -51,13 +51,23 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return 100 * max(0.0, centre - half), 100 * min(1.0, centre + half)
 
 
-def check_no_chunk_leak(suite: SuiteSettings, chunk_size: int) -> None:
-    """A chunk planned at the cue's last frame must end before the choice; otherwise a policy without memory
-    could execute, in the choice phase, actions it planned while it saw the answer."""
-    if suite.delay_steps < chunk_size - 1:
+def check_no_chunk_leak(suite: SuiteSettings, chunk_size: int, ensemble_horizon: int | None = None) -> None:
+    """No action planned while the cue was visible may be executed in the choice phase, for any
+    ``n_action_steps`` up to ``chunk_size`` (model calls every n steps from the reset) and, when given, for
+    the action ensemble (a call every step, averaging the chunks of the last ``ensemble_horizon`` steps)."""
+    choice = suite.cue_steps + suite.delay_steps
+    for n in range(1, chunk_size + 1):
+        for call in range(0, suite.cue_steps, n):  # the calls that see the cue
+            if call + n - 1 >= choice:
+                raise ValueError(
+                    f"With n_action_steps={n} the chunk planned at step {call} (cue visible) is executed up to "
+                    f"step {call + n - 1}, in the choice phase (from step {choice}): lengthen delay_steps."
+                )
+    if ensemble_horizon is not None and ensemble_horizon >= suite.delay_steps + 2:
         raise ValueError(
-            f"delay_steps={suite.delay_steps} < chunk_size - 1 = {chunk_size - 1}: an action chunk planned while "
-            "the cue was visible would reach into the choice phase. Lengthen the delay or shorten the chunk."
+            f"The action ensemble averages chunks of the last {ensemble_horizon} steps: at the first choice "
+            f"step (step {choice}) that includes chunks planned while the cue was visible. Need delay_steps >= "
+            f"{ensemble_horizon - 1}, got {suite.delay_steps}."
         )
 
 
@@ -65,13 +75,13 @@ def check_no_chunk_leak(suite: SuiteSettings, chunk_size: int) -> None:
 class TrainSettings:
     """lerobot-train settings of the tiny preset on a memory-suite dataset (CPU)."""
 
-    steps: int = 2000
+    steps: int = 3000
     batch_size: int = 16
     lr: float = 1e-3
-    # The bank of a training sample: 4 burn-in + 3 window frames, 4 steps apart, reach 24 steps back, past the
-    # cue (steps 0-3) from every frame of the choice phase (steps 12 to about 22 with the default delay).
+    # A window of 3 frames, 4 steps apart, reaches 8 steps back: to the cue (steps 0-3) from the first
+    # steps of the choice phase (from step 8 with the default delay), where the choice is made.
     memory_window: int = 3
-    memory_burn_in: int = 4
+    memory_burn_in: int = 0
     n_action_steps: int = 4
     chunk_size: int = 8
     num_workers: int = 2

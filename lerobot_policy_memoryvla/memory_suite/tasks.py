@@ -17,8 +17,9 @@ Touching the wrong object ends the episode as a failure.
 Only memory can solve them, also for policies that execute action chunks: before the choice (during the cue
 and the delay) and for ``hold_steps`` after each button press the agent is held where it is and its actions
 are ignored (no-op phases), so neither its body nor a chunk planned while the cue was visible can carry
-the answer. A chunk of C actions planned at the cue's last frame ends before the choice when
-``delay_steps >= C - 1`` (the experiments check this against the policy's chunk size). The settings every
+the answer. With the default cue and delay of 4 steps, no chunk of up to 8 actions planned while the cue was
+visible is executed in the choice phase, and none is averaged by an action ensemble of horizon up to 5
+(``experiment.check_no_chunk_leak``, which the experiment scripts run against the policy's settings). The settings every
 piece of the suite shares (tasks, recorder, env config, experiments) live in one place: ``SuiteSettings``.
 
 Each task has a scripted expert (``expert_action``) with small noise and a cue-blind variant of it
@@ -59,7 +60,7 @@ class SuiteSettings:
 
     image_size: int = 64
     cue_steps: int = 4
-    delay_steps: int = 8
+    delay_steps: int = 4
     hold_steps: int = 8
 
     def task_kwargs(self) -> dict[str, int]:

@@ -1,0 +1,85 @@
+"""Training on several GPUs or nodes through Accelerate (``accelerate launch ... lerobot-train``).
+
+Two things the policy does for it:
+
+* FSDP units: the repeated blocks that ``fsdp_transformer_layer_cls_to_wrap`` names in
+  ``configs/accelerate/fsdp_*.yaml`` (DiT blocks, LLM decoder layers, ViT blocks, memory streams); ``fsdp_units`` lists the
+  modules an FSDP auto-wrap by those class names shards and what is left in the root unit.
+* RAM-efficient construction: with ``fsdp_cpu_ram_efficient_loading: true`` Accelerate broadcasts rank 0's
+  weights to the other ranks (``fsdp_sync_module_states: true``). The policy then builds its parameters
+  on those ranks as uninitialised storage that the OS maps lazily (no host RAM until written) and reads no
+  weight file there, so 8 ranks on one node hold one copy of the weights in host memory, not 8.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections import defaultdict
+
+import torch
+from accelerate import init_empty_weights
+from torch import nn
+
+
+def loads_weights_elsewhere() -> bool:
+    """True on the ranks that receive their weights from local rank 0 (FSDP with RAM-efficient loading)."""
+    fsdp = os.environ.get("ACCELERATE_USE_FSDP", "false").lower() == "true"
+    efficient = os.environ.get("FSDP_CPU_RAM_EFFICIENT_LOADING", "false").lower() == "true"
+    return fsdp and efficient and int(os.environ.get("LOCAL_RANK", "0")) != 0
+
+
+def lazy_parameters():
+    """Context for building a module whose parameters are placeholders (buffers are built as usual, so
+    computed constants such as normalisation statistics and rotary frequencies are right on every rank);
+    call ``materialise_lazily`` on the module afterwards."""
+    return init_empty_weights(include_buffers=False)
+
+
+def materialise_lazily(module: nn.Module) -> nn.Module:
+    """Replaces the meta parameters of ``module`` by uninitialised CPU storage (untouched pages cost no
+    RAM), keeping ``requires_grad``; the values arrive from rank 0 when FSDP syncs the module states."""
+    for sub in module.modules():
+        for name, param in list(sub.named_parameters(recurse=False)):
+            if param.is_meta:
+                storage = torch.empty(param.shape, dtype=param.dtype, device="cpu")
+                sub.register_parameter(name, nn.Parameter(storage, requires_grad=param.requires_grad))
+    return module
+
+
+def construction_context():
+    """Where the network is built: placeholders on ranks that get their weights from rank 0."""
+    return lazy_parameters() if loads_weights_elsewhere() else contextlib.nullcontext()
+
+
+def fsdp_unit_classes(policy: nn.Module) -> list[str]:
+    """Class names of the blocks to wrap as FSDP units: the DiT block, the LLM's decoder layer (its
+    ``_no_split_modules``), the ViT blocks of both featurizers and the memory streams (the cognitive one
+    alone has 424M parameters at the paper's size)."""
+    model = policy.model
+    names = [type(model.action_expert.net.blocks[0]).__name__]
+    streams = [s for s in (model.memory.per_mem_bank, model.memory.cog_mem_bank) if s is not None]
+    names += [type(stream).__name__ for stream in streams]
+    names += list(getattr(model.cognition.llm, "_no_split_modules", None) or [])
+    vision = model.cognition.vision_backbone
+    for featurizer in (vision.dino_featurizer, vision.siglip_featurizer):
+        names.append(type(featurizer.blocks[0]).__name__)
+    return sorted(set(names))
+
+
+def fsdp_units(policy: nn.Module, classes: list[str] | None = None) -> dict[str, dict[str, int]]:
+    """What an FSDP transformer auto-wrap by ``classes`` (default ``fsdp_unit_classes``) makes of the
+    policy: {class name or "root": {"units": n, "parameters": p}}, "root" being everything outside them."""
+    classes = set(classes or fsdp_unit_classes(policy))
+    units: dict[str, dict[str, int]] = defaultdict(lambda: {"units": 0, "parameters": 0})
+    wrapped: set[int] = set()
+    for module in policy.modules():
+        name = type(module).__name__
+        if name in classes and id(module) not in wrapped:
+            params = list(module.parameters())
+            wrapped.update(id(m) for m in module.modules())
+            units[name]["units"] += 1
+            units[name]["parameters"] += sum(p.numel() for p in params)
+    in_units = sum(u["parameters"] for u in units.values())
+    units["root"] = {"units": 1, "parameters": sum(p.numel() for p in policy.parameters()) - in_units}
+    return dict(units)
