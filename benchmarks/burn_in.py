@@ -34,8 +34,8 @@ from lerobot_policy_memoryvla.memory_suite.experiment import (
     TrainSettings,
     check_no_chunk_leak,
     evaluate,
+    pooled,
     train,
-    wilson_interval,
 )
 from lerobot_policy_memoryvla.memory_suite.record import record
 
@@ -83,9 +83,8 @@ def main() -> None:
         started = time.time()
         checkpoint = train(dataset, args.output / f"train_{tag}", settings, clock)
         train_s = time.time() - started
-        successes = episodes = 0
-        for seed in EVAL_SEEDS:
-            overall = evaluate(
+        runs = [
+            evaluate(
                 checkpoint,
                 TASK,
                 args.output / f"eval_{tag}_{seed}",
@@ -94,15 +93,9 @@ def main() -> None:
                 suite=SUITE,
                 seed=seed,
             )
-            successes += round(overall["pc_success"] * overall["n_episodes"] / 100)
-            episodes += overall["n_episodes"]
-        results[name] = {
-            "overrides": overrides,
-            "success": 100 * successes / episodes,
-            "interval": wilson_interval(successes, episodes),
-            "episodes": episodes,
-            "train_seconds": round(train_s),
-        }
+            for seed in EVAL_SEEDS
+        ]
+        results[name] = {"overrides": overrides, **pooled(runs), "train_seconds": round(train_s)}
         results_path.write_text(json.dumps(results, indent=2))
 
     chance = 100 * make_memory_env(TASK).unwrapped.chance

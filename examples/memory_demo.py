@@ -24,9 +24,9 @@ from lerobot_policy_memoryvla.memory_suite.experiment import (
     TrainSettings,
     check_no_chunk_leak,
     evaluate,
+    pooled,
     slug,
     train,
-    wilson_interval,
 )
 from lerobot_policy_memoryvla.memory_suite.record import record
 
@@ -91,18 +91,6 @@ def table(rows: list[dict]) -> str:
             f"| {cell(r['no memory, whole chunk'])} | {r['chance']:.1f}% |"
         )
     return "\n".join(lines)
-
-
-def pooled(runs: list[dict]) -> dict:
-    """Success over all evaluation runs with its 95% Wilson interval, and each run's rate."""
-    n = sum(run["n_episodes"] for run in runs)
-    successes = sum(round(run["pc_success"] * run["n_episodes"] / 100) for run in runs)
-    return {
-        "success": 100 * successes / n,
-        "interval": wilson_interval(successes, n),
-        "episodes": n,
-        "per_seed": [run["pc_success"] for run in runs],
-    }
 
 
 def main() -> None:

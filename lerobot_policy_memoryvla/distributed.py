@@ -13,7 +13,6 @@ Two things the policy does for it:
 
 from __future__ import annotations
 
-import contextlib
 import os
 from collections import defaultdict
 
@@ -45,11 +44,6 @@ def materialise_lazily(module: nn.Module) -> nn.Module:
                 storage = torch.empty(param.shape, dtype=param.dtype, device="cpu")
                 sub.register_parameter(name, nn.Parameter(storage, requires_grad=param.requires_grad))
     return module
-
-
-def construction_context():
-    """Where the network is built: placeholders on ranks that get their weights from rank 0."""
-    return lazy_parameters() if loads_weights_elsewhere() else contextlib.nullcontext()
 
 
 def fsdp_unit_classes(policy: nn.Module) -> list[str]:

@@ -404,6 +404,27 @@ class PerceptualCognitiveMemory(nn.Module):
             out.append(stream.read(banks, readers.flatten(0, 1)).unflatten(0, (B, S)))
         return out[0], out[1]
 
+    def scan(
+        self, state: MemoryState, p: Tensor, c: Tensor, t: Tensor, valid: Tensor, frames: list[int]
+    ) -> tuple[Tensor | None, Tensor | None, MemoryState]:
+        """The memory step over the F frames of B histories in temporal order, from ``state``.
+
+        p: [B, F, N_p, d_p], c: [B, F, 1, d_c], t / valid: [B, F] (padded frames are not written).
+        Returns what the frames ``frames`` read, p~ [B, S, N_p, d_p] and c~ [B, S, 1, d_c] (None for no
+        frames), and the state after the last frame.
+        """
+        fused_p, fused_c = [], []
+        for k in range(valid.shape[1]):
+            if k not in frames and not valid[:, k].any():
+                continue  # a step that writes no row and whose result is not needed changes nothing
+            p_k, c_k, state = self(state, p[:, k], c[:, k], t[:, k], valid[:, k])
+            if k in frames:
+                fused_p.append(p_k)
+                fused_c.append(c_k)
+        if not frames:
+            return None, None, state
+        return torch.stack(fused_p, dim=1), torch.stack(fused_c, dim=1), state
+
     def forward(
         self, state: MemoryState, p: Tensor, c: Tensor, t: Tensor, write_mask: Tensor | None = None
     ) -> tuple[Tensor, Tensor, MemoryState]:

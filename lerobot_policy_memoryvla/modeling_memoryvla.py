@@ -28,7 +28,7 @@ from torchvision.transforms import RandomResizedCrop
 from .action_expert import ActionExpert
 from .cognition import DinoSigLIPBackbone, VisionLanguageCognition, build_featurizer, build_llm
 from .configuration_memoryvla import MemoryVLAConfig, chunk_index_table
-from .distributed import construction_context, loads_weights_elsewhere, materialise_lazily
+from .distributed import lazy_parameters, loads_weights_elsewhere, materialise_lazily
 from .ensemble import EnsembleState
 from .hub import checkpoint_file, model_card, read_eval_info
 from .memory import MemoryState, PerceptualCognitiveMemory
@@ -137,14 +137,8 @@ class MemoryVLA(nn.Module):
         else:  # the scan: the memory step of inference, frame after frame
             if state is None:
                 state = self.memory.empty_state(B, device=p.device)  # fp32 entries, as at inference
-            fused_p, fused_c = [], []
-            for k in range(W):
-                p_k, c_k, state = self.memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
-                if k in supervised:
-                    fused_p.append(p_k)
-                    fused_c.append(c_k)
-            fused_p = torch.stack(fused_p, dim=1).flatten(0, 1)  # [B*S, N_p, d_p]
-            fused_c = torch.stack(fused_c, dim=1).flatten(0, 1)  # [B*S, 1, d_c]
+            fused_p, fused_c, _ = self.memory.scan(state, p, c, t, valid, frames=supervised)
+            fused_p, fused_c = fused_p.flatten(0, 1), fused_c.flatten(0, 1)  # [B*S, ...]
         # The action expert sees real frames only; padded slots before the episode start get loss 0.
         real = valid[:, supervised].flatten().nonzero().squeeze(1)  # [S'] of B*S
         loss = self.action_expert.loss(
@@ -235,11 +229,14 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                     "dataset frames between two model calls."
                 )
         self.config = config
-        # Ranks that get their weights from rank 0 (FSDP, RAM-efficient loading) read none themselves.
-        load_pretrained_weights = load_pretrained_weights and not loads_weights_elsewhere()
-        with construction_context():
+        # Ranks that get their weights from rank 0 (FSDP, RAM-efficient loading) build placeholders and
+        # read no weights themselves.
+        placeholders = loads_weights_elsewhere()
+        load_pretrained_weights = load_pretrained_weights and not placeholders
+        with lazy_parameters() if placeholders else contextlib.nullcontext():
             self.model = MemoryVLA(config, load_pretrained_weights=load_pretrained_weights)
-        materialise_lazily(self.model)
+        if placeholders:
+            materialise_lazily(self.model)
         # [E, 2] (first dataset index, length) per episode index: frame indices and loss weights in training.
         self.register_buffer("_episodes", None, persistent=False)
         self._warned_unweighted = False
@@ -540,10 +537,10 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         if self._episodes is None or "episode_index" not in batch or "index" not in batch:
             return None
         episode = batch["episode_index"].reshape(-1).long().to(self._episodes.device)
-        known = (episode >= 0) & (episode < self._episodes.shape[0])
         rows = self._episodes[episode.clamp(0, self._episodes.shape[0] - 1)]
-        if not (known & (rows[:, 1] > 0)).all():
-            bad = int(episode[~(known & (rows[:, 1] > 0))][0])
+        known = (episode >= 0) & (episode < self._episodes.shape[0]) & (rows[:, 1] > 0)  # [B]
+        if not known.all():
+            bad = int(episode[~known][0])
             raise KeyError(
                 f"episode_index {bad} is not among the {int((self._episodes[:, 1] > 0).sum())} episodes the policy "
                 "was given (set_episodes / the dataset metadata): the batch comes from another dataset."
@@ -618,14 +615,6 @@ class MemoryVLAPolicy(PreTrainedPolicy):
             c = c.to(c_real.dtype).index_copy(0, real, c_real)
         return p.unflatten(0, (B, F)), c.unflatten(0, (B, F))
 
-    def _burn_in(self, p: Tensor, c: Tensor, t: Tensor, valid: Tensor) -> MemoryState:
-        """The bank after the burn-in frames (p [B, H, ...], t / valid [B, H]), built with the memory step."""
-        state = self.model.memory.empty_state(valid.shape[0], device=p.device)
-        for k in range(valid.shape[1]):
-            if valid[:, k].any():  # a step that writes no row leaves the banks as they are
-                _, _, state = self.model.memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
-        return state
-
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean", **noise) -> tuple[Tensor, dict]:
         """Diffusion loss over history windows (see ``MemoryVLA.window_loss``), after the burn-in frames
         (``memory_burn_in``) filled the bank, each supervised frame weighted as ``loss_weighting`` says.
@@ -659,7 +648,8 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         if H:  # no gradients, no loss: the burn-in only fills the bank
             with torch.no_grad():
                 p_h, c_h = self._encode_frames(images[:, :H], valid[:, :H], batch)
-                state = self._burn_in(p_h, c_h, t[:, :H], valid[:, :H])
+                state = self.model.memory.empty_state(B, device=p_h.device)
+                *_, state = self.model.memory.scan(state, p_h, c_h, t[:, :H], valid[:, :H], frames=[])
         p, c = self._encode_frames(images[:, H:], valid[:, H:], batch)  # [B, W, ...]
 
         if ACTION not in batch:

@@ -163,6 +163,17 @@ def noise_for(policy, batch_size, seed):
     return torch.randn(batch_size, policy.config.chunk_size, policy.config.action_dim, generator=g)
 
 
+def window_noise(policy, batch_size, supervised, seed=0):
+    """Fixed ``ActionExpert.loss`` draws for ``batch_size`` windows of ``supervised`` supervised frames."""
+    g = torch.Generator().manual_seed(seed)
+    R, T, A = policy.config.repeated_diffusion_steps, policy.config.chunk_size, policy.config.action_dim
+    return {
+        "noise": torch.randn(R, batch_size * supervised, T, A, generator=g),
+        "timesteps": torch.randint(0, 100, (R, batch_size * supervised), generator=g),
+        "drop": torch.zeros(R, batch_size * supervised, dtype=torch.bool),
+    }
+
+
 def rollout(policy, frames, seed=0):
     """Actions of select_action over `frames` (list of prepared batches), with fixed per-call noise."""
     actions, calls = [], 0

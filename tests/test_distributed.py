@@ -109,7 +109,9 @@ def meta_policy(preset: str) -> MemoryVLAPolicy:
     config.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, 224, 224))}
     config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
     with torch.device("meta"):
-        return MemoryVLAPolicy(config, load_pretrained_weights=False)
+        policy = MemoryVLAPolicy(config, load_pretrained_weights=False)
+    assert all(p.is_meta for p in policy.parameters())  # nothing allocated for the 8B parameters
+    return policy
 
 
 def test_fsdp_units_of_the_paper_preset():

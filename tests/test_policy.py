@@ -17,6 +17,7 @@ from helpers import (
     processors,
     rollout,
     training_batch,
+    window_noise,
 )
 from lerobot_policy_memoryvla import MemoryVLAPolicy
 
@@ -217,16 +218,6 @@ def test_training_loss_and_gradients():
     for name in ("cognition.llm", "cognition.vision_backbone", "memory.per_mem_bank", "memory.cog_mem_bank"):
         module = policy.model.get_submodule(name)
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), name
-
-
-def window_noise(policy, batch_size, supervised, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    R, T, A = policy.config.repeated_diffusion_steps, policy.config.chunk_size, policy.config.action_dim
-    return {
-        "noise": torch.randn(R, batch_size * supervised, T, A, generator=g),
-        "timesteps": torch.randint(0, 100, (R, batch_size * supervised), generator=g),
-        "drop": torch.zeros(R, batch_size * supervised, dtype=torch.bool),
-    }
 
 
 def test_window_loss_equals_sequential_single_frame_steps():

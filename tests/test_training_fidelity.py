@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import IMAGE_KEY, make_config, make_policy, prepared, processors, training_batch
+from helpers import IMAGE_KEY, make_config, make_policy, prepared, processors, training_batch, window_noise
 from lerobot_policy_memoryvla.modeling_memoryvla import augment_windows, frame_loss_weights
 
 
@@ -51,16 +51,6 @@ def test_last_frame_loss_needs_no_weights():
     assert torch.equal(weights, torch.ones(50, 1))
 
 
-def window_draws(policy, B, S, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    R, T, A = policy.config.repeated_diffusion_steps, policy.config.chunk_size, policy.config.action_dim
-    return {
-        "noise": torch.randn(R, B * S, T, A, generator=g),
-        "timesteps": torch.randint(0, 100, (R, B * S), generator=g),
-        "drop": torch.zeros(R, B * S, dtype=torch.bool),
-    }
-
-
 def with_episodes(policy, batch, frames, lengths):
     """Puts samples at frames ``frames`` of episodes of ``lengths`` frames (one episode per row)."""
     B = len(frames)
@@ -76,7 +66,7 @@ def test_forward_weights_each_supervised_frame_by_its_window_count():
     B, W = 2, 4
     batch = prepared(policy, training_batch(policy.config, batch_size=B))
     batch = with_episodes(policy, batch, frames=[12, 30], lengths=[40, 33])
-    draws = window_draws(policy, B, W)
+    draws = window_noise(policy, B, W)
     loss, _ = policy.forward(batch, **draws)
     frame = policy._frame_index(batch, policy._episode_rows(batch))
     p, c = policy._encode_frames(batch[IMAGE_KEY], torch.ones(B, W, dtype=torch.bool), batch)
@@ -136,7 +126,7 @@ def test_burn_in_bank_consolidates_like_inference_and_feeds_the_window():
     B = 2
     batch = prepared(policy, training_batch(make_config(memory_window=H + W), batch_size=B))
     batch = with_episodes(policy, batch, frames=[40, 45], lengths=[60, 60])
-    draws = window_draws(policy, B, W)
+    draws = window_noise(policy, B, W)
     loss, _ = policy.forward(batch, **draws)
 
     valid = torch.ones(B, H + W, dtype=torch.bool)
@@ -209,7 +199,7 @@ def test_neutral_padding_fills_past_the_end_and_is_supervised():
     unflagged = {**out, "action_is_pad": torch.zeros_like(pad)}
     for mode, ignores_flags in (("neutral", True), ("mask", False)):
         policy = make_policy(gripper_index=6, action_padding=mode, augment_images=False).eval()
-        draws = window_draws(policy, 2, 4)
+        draws = window_noise(policy, 2, 4)
         flagged_loss = policy.forward(dict(out), **draws)[0]
         unflagged_loss = policy.forward(dict(unflagged), **draws)[0]
         assert bool(torch.isclose(flagged_loss, unflagged_loss)) == ignores_flags, mode

@@ -51,6 +51,19 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return 100 * max(0.0, centre - half), 100 * min(1.0, centre + half)
 
 
+def pooled(runs: list[dict]) -> dict:
+    """Success over several evaluations (eval_info.json ``overall`` blocks) with its 95% Wilson interval,
+    and each evaluation's rate."""
+    n = sum(run["n_episodes"] for run in runs)
+    successes = sum(round(run["pc_success"] * run["n_episodes"] / 100) for run in runs)
+    return {
+        "success": 100 * successes / n,
+        "interval": wilson_interval(successes, n),
+        "episodes": n,
+        "per_seed": [run["pc_success"] for run in runs],
+    }
+
+
 def check_no_chunk_leak(suite: SuiteSettings, chunk_size: int, ensemble_horizon: int | None = None) -> None:
     """No action planned while the cue was visible may be executed in the choice phase, for any
     ``n_action_steps`` up to ``chunk_size`` (model calls every n steps from the reset) and, when given, for
