@@ -32,11 +32,11 @@ VARIANTS: dict[str, dict[str, str]] = {
     "base (both, gate, merge, TE)": {},
     "memory: cognitive only": {"memory_type": "cognitive"},
     "memory: perceptual only": {"memory_type": "perceptual"},
-    "memory: none": {"memory_type": "none"},
+    "memory: none": {"memory_type": "none", "memory_burn_in": "0"},  # a burn-in needs a bank
     "fusion: add": {"memory_fusion": "add"},
     "timestep encoding: off": {"memory_timestep_encoding": "false"},
-    # An episode makes ~5 model calls, so at inference a bank of L=2 consolidates before the decision; the
-    # training windows of 3 frames never read a consolidated bank (benchmarks/burn_in.py trains with one).
+    # An episode makes ~5 model calls, so at inference a bank of L=2 consolidates before the decision; in
+    # training the burn-in (3 frames) and the window (3) overflow it and merge the same way.
     "L=2, consolidation: merge": {"memory_length": "2"},
     "L=2, consolidation: fifo": {"memory_length": "2", "memory_consolidation": "fifo"},
 }

@@ -1,22 +1,23 @@
 """Training banks that consolidate: history windows alone against a burn-in, with a bank shorter than the
-episode's model calls.
+model calls made before the decision.
 
-ShellGame with a delay of 12 steps (cue 4 steps: the choice starts at step 16; the model is called every 4
-steps, about 8 calls per episode) and a bank of L=2 entries, so at inference the bank has merged the cue
-with the delay frames' entries before the decision (the merge keeps the cue: the delay frames are alike).
-Both variants train the tiny preset with windows of 2 frames 4 steps apart, the same steps and batch:
+ShellGame with the suite's defaults (cue 4 steps, delay 4: the choice starts at step 8), the model called
+every 2 steps (``n_action_steps=2``, so 4 calls before the decision) and a bank of L=2 entries: at inference
+the bank has overflowed and merged twice when the decision is made (the merge takes the most similar
+adjacent pair: two identical cue frames or two identical delay frames, so the cue survives, averaged).
+Both variants train the tiny preset with windows of 2 frames 2 steps apart, the same steps and batch:
 
-* "window only": the bank is rebuilt from the window alone, which reaches 4 steps back: no choice frame
-  ever reads the cue, and no delay frame that reads it has a chunk (8 actions) reaching the choice. The
-  bank never overflows either: training can teach neither retrieving the cue nor reading a merged bank.
+* "window only": the bank is rebuilt from the window alone (one entry, 2 steps back): a decision frame is
+  never supervised with the cue in memory, and no bank it reads has ever merged.
 * "burn-in": 4 older frames at the same stride (``memory_burn_in=4``) first fill the bank without
-  gradients: it reaches 20 steps back, to the cue from the first choice steps, and overflows and merges
-  as at inference.
+  gradients: it reaches 10 steps back, to the cue from the decision frames, and overflows and merges as at
+  inference.
 
+The cue frames' own chunks (8 actions) reach into the choice, so both can learn to encode the ball.
 Each checkpoint is evaluated through lerobot-eval on two evaluation seeds (200 episodes); the table gives
 success with 95% Wilson intervals and the training time of each.
 
-    python benchmarks/burn_in.py [--steps 3000] [--output outputs/burn_in]
+    python benchmarks/burn_in.py [--steps N] [--output outputs/burn_in]
 
 Not part of CI (several CPU-minutes of training per variant on a 2-core machine).
 """
@@ -26,9 +27,10 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
-from lerobot_policy_memoryvla.memory_suite import SuiteSettings, make_memory_env
+from lerobot_policy_memoryvla.memory_suite import DEFAULTS, make_memory_env
 from lerobot_policy_memoryvla.memory_suite.experiment import (
     Clock,
     TrainSettings,
@@ -40,18 +42,14 @@ from lerobot_policy_memoryvla.memory_suite.experiment import (
 from lerobot_policy_memoryvla.memory_suite.record import record
 
 TASK = "ShellGame"
-SUITE = SuiteSettings(delay_steps=12)
-WINDOW = 2
-BANK = {"memory_length": "2"}
-VARIANTS: dict[str, dict[str, str]] = {
-    "window only": {**BANK, "memory_burn_in": "0"},
-    "burn-in (4 frames)": {**BANK, "memory_burn_in": "4"},
-}
+SUITE = DEFAULTS
+WINDOW, CALL_EVERY, BANK = 2, 2, 2  # memory_window, n_action_steps (= memory_stride), memory_length
+VARIANTS = {"window only": 0, "burn-in (4 frames)": 4}  # name -> memory_burn_in
 EVAL_SEEDS = (100_000, 200_000)
 
 
 def main() -> None:
-    defaults = TrainSettings(memory_window=WINDOW)
+    defaults = TrainSettings(memory_window=WINDOW, n_action_steps=CALL_EVERY)
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -70,16 +68,17 @@ def main() -> None:
         record(TASK, args.episodes, dataset, repo_id=f"local/{dataset.name}", settings=SUITE)
     results_path = args.output / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
-    for name, overrides in VARIANTS.items():
+    for name, burn_in in VARIANTS.items():
         if name in results:  # resumable: finished variants are kept
             continue
         tag = name.split(" ")[0].replace("-", "_")
-        settings = TrainSettings(
-            memory_window=WINDOW,
+        settings = replace(
+            defaults,
             steps=args.steps,
-            policy_overrides={**defaults.policy_overrides, **overrides},
+            memory_burn_in=burn_in,
+            policy_overrides={**defaults.policy_overrides, "memory_length": str(BANK)},
         )
-        clock.log(f"{name}: training ({args.steps} steps, {overrides})")
+        clock.log(f"{name}: training ({args.steps} steps, memory_burn_in={burn_in})")
         started = time.time()
         checkpoint = train(dataset, args.output / f"train_{tag}", settings, clock)
         train_s = time.time() - started
@@ -95,13 +94,14 @@ def main() -> None:
             )
             for seed in EVAL_SEEDS
         ]
-        results[name] = {"overrides": overrides, **pooled(runs), "train_seconds": round(train_s)}
+        results[name] = {"memory_burn_in": burn_in, **pooled(runs), "train_seconds": round(train_s)}
         results_path.write_text(json.dumps(results, indent=2))
 
     chance = 100 * make_memory_env(TASK).unwrapped.chance
     lines = [
-        f"{TASK}, cue {SUITE.cue_steps} + delay {SUITE.delay_steps} steps, memory_length 2, window {WINDOW} x stride 4, "
-        f"{args.steps} steps of batch {defaults.batch_size}; chance {chance:.1f}%",
+        f"{TASK}, cue {SUITE.cue_steps} + delay {SUITE.delay_steps} steps, a model call every {CALL_EVERY} steps, "
+        f"memory_length {BANK}, window {WINDOW} x stride {CALL_EVERY}, {args.steps} steps of batch "
+        f"{defaults.batch_size}; chance {chance:.1f}%",
         "",
         "| training | success (95% interval) | episodes | training time |",
         "|---|---|---|---|",

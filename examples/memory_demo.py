@@ -2,13 +2,13 @@
 
 1. record expert demonstrations of ShellGame as a LeRobotDataset (the memory-suite recorder);
 2. ``lerobot-train --policy.type=memoryvla`` the tiny preset twice: with the PCMB (memory_type=both) and
-   without it (memory_type=none, everything else identical);
+   without it (memory_type=none and no burn-in, which only fills a bank; everything else identical);
 3. ``lerobot-eval`` both checkpoints in the gymnasium env (``--env.type=memory_suite``) on three evaluation
    seeds, and the no-memory one also with the action ensemble and with whole chunks executed (chunks are
    memory too: with them it must still be at chance);
 4. print a table (success with 95% Wilson intervals, chance) and save a bar plot.
 
-    python examples/memory_demo.py [--task ShellGame] [--steps 2000] [--output DIR]
+    python examples/memory_demo.py [--task ShellGame] [--steps N] [--burn-in N] [--output DIR]
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from lerobot_policy_memoryvla.memory_suite import DEFAULTS, TASKS, make_memory_env
@@ -30,6 +31,7 @@ from lerobot_policy_memoryvla.memory_suite.experiment import (
 )
 from lerobot_policy_memoryvla.memory_suite.record import record
 
+# memory_type of each variant; only the one with memory gets the burn-in.
 VARIANTS = {"memory": "both", "no memory": "none"}
 EVAL_SEEDS = (100_000, 200_000, 300_000)  # each: other episodes and other diffusion noise
 ENSEMBLE_HORIZON = (
@@ -106,13 +108,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=defaults.steps)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     parser.add_argument("--lr", type=float, default=defaults.lr)
+    parser.add_argument(
+        "--burn-in", type=int, default=defaults.memory_burn_in, help="memory_burn_in of the memory run"
+    )
     parser.add_argument("--eval-episodes", type=int, default=100, help="per evaluation seed")
     args = parser.parse_args()
     if args.output is None:
         args.output = Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
     if args.output.exists():
         raise SystemExit(f"{args.output} exists: remove it or choose another --output")
-    settings = TrainSettings(steps=args.steps, batch_size=args.batch_size, lr=args.lr)
+    settings = TrainSettings(
+        steps=args.steps, batch_size=args.batch_size, lr=args.lr, memory_burn_in=args.burn_in
+    )
     suite = DEFAULTS  # the recorder and every evaluation use the same suite settings
     check_no_chunk_leak(suite, settings.chunk_size, ENSEMBLE_HORIZON)
 
@@ -125,10 +132,14 @@ def main() -> None:
         row = {"task": task, "chance": 100 * make_memory_env(task).unwrapped.chance}
         for name, memory_type in VARIANTS.items():
             tag = f"{slug(task)}_{memory_type}"
-            overrides = {**settings.policy_overrides, "memory_type": memory_type}
-            variant = TrainSettings(**{**vars(settings), "policy_overrides": overrides})
+            variant = replace(
+                settings,
+                memory_burn_in=settings.memory_burn_in if memory_type != "none" else 0,
+                policy_overrides={**settings.policy_overrides, "memory_type": memory_type},
+            )
             clock.log(
-                f"{task}: lerobot-train memoryvla (tiny), memory_type={memory_type}, {settings.steps} steps"
+                f"{task}: lerobot-train memoryvla (tiny), memory_type={memory_type}, burn-in "
+                f"{variant.memory_burn_in}, {settings.steps} steps"
             )
             checkpoint = train(dataset, args.output / f"train_{tag}", variant, clock)
             runs = []

@@ -220,7 +220,9 @@ class MemoryVLAConfig(PreTrainedConfig):
             the bank: they pass the VLM and the memory step without gradients and get no loss. With
             burn_in + window > memory_length the training bank overflows and consolidates, as the inference
             bank does once an episode is longer than L model calls; 0 = the window alone (the bank starts
-            empty at the window's first frame).
+            empty at the window's first frame). Without it the first frames of a window are supervised
+            with a bank that lacks everything before the window, which inference never sees: on the memory
+            suite that alone kept memory at 77% instead of 100% (README, the demo). Needs a memory.
         memory_burn_in_stride: frames between two burn-in entries; None = `memory_stride`. A coarser stride
             reaches further back for the same cost.
         loss_frames: "all" supervises the action chunk of every frame of the window (the authors' group
@@ -433,6 +435,11 @@ class MemoryVLAConfig(PreTrainedConfig):
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
         if self.memory_burn_in < 0:
             raise ValueError(f"`memory_burn_in` must be >= 0, got {self.memory_burn_in}.")
+        if self.memory_burn_in and self.memory_type == "none":
+            raise ValueError(
+                f"`memory_burn_in` ({self.memory_burn_in}) only fills the memory bank, and memory_type='none' "
+                "has none: set --policy.memory_burn_in=0."
+            )
         if self.n_action_steps > self.chunk_size:
             raise ValueError(
                 f"`n_action_steps` ({self.n_action_steps}) cannot exceed `chunk_size` ({self.chunk_size})."

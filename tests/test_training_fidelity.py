@@ -159,6 +159,8 @@ def test_burn_in_offsets_and_delta_indices():
     assert make_config(memory_window=3, memory_burn_in=2).burn_in_offsets == [-16, -12]  # default stride
     with pytest.raises(ValueError, match="memory_burn_in"):
         make_config(memory_burn_in=-1)
+    with pytest.raises(ValueError, match=r"memory_burn_in` \(2\) only fills the memory bank.*'none'"):
+        make_config(memory_burn_in=2, memory_type="none")
 
 
 @pytest.mark.parametrize(

@@ -48,7 +48,8 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return 100 * max(0.0, centre - half), 100 * min(1.0, centre + half)
+    # The interval always holds p; min/max only undo rounding at p = 0 or 1 (e.g. 300/300 -> 99.99999...).
+    return 100 * min(p, centre - half), 100 * max(p, centre + half)
 
 
 def pooled(runs: list[dict]) -> dict:
@@ -88,13 +89,15 @@ def check_no_chunk_leak(suite: SuiteSettings, chunk_size: int, ensemble_horizon:
 class TrainSettings:
     """lerobot-train settings of the tiny preset on a memory-suite dataset (CPU)."""
 
-    steps: int = 3000
+    steps: int = 2000
     batch_size: int = 16
     lr: float = 1e-3
     # A window of 3 frames, 4 steps apart, reaches 8 steps back: to the cue (steps 0-3) from the first
-    # steps of the choice phase (from step 8 with the default delay), where the choice is made.
+    # steps of the choice phase (from step 8 with the default delay), where the choice is made. The
+    # burn-in (3 frames, 12 more steps back) gives the window's first frames the bank inference has there
+    # (the whole episode so far); without it they are supervised with a bank that lacks the cue.
     memory_window: int = 3
-    memory_burn_in: int = 0
+    memory_burn_in: int = 3
     n_action_steps: int = 4
     chunk_size: int = 8
     num_workers: int = 2
