@@ -82,3 +82,24 @@ def test_demo_script_end_to_end(tmp_path):
     assert row["no memory, ensemble"]["episodes"] == row["no memory, whole chunk"]["episodes"] == 2
     assert (output / "results.png").stat().st_size > 0
     assert "with memory" in result.stdout and "results.png" in result.stdout
+
+
+@pytest.mark.slow
+def test_outcome_breakdown_script(tiny_checkpoint, tmp_path):
+    counts_file = tmp_path / "outcomes.json"
+    command = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "outcomes.py"),
+        str(tiny_checkpoint),
+        "--task=RememberColor-3",
+        "--episodes=3",
+        "--batch-size=2",  # a last batch of one env
+        f"--json={counts_file}",
+    ]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-4000:]
+    counts = json.loads(counts_file.read_text())
+    outcomes = {k: v for k, v in counts.items() if k not in ("task", "episodes")}
+    assert counts["episodes"] == 3 and sum(outcomes.values()) == 3
+    assert set(outcomes) <= {"success", "wrong object", "out of time"}
+    assert "| out of time |" in result.stdout  # every outcome has a row, also with no episodes
