@@ -24,6 +24,7 @@ from lerobot_policy_memoryvla.memory_suite.experiment import (
     evaluate,
     slug,
     train,
+    wilson_interval,
 )
 from lerobot_policy_memoryvla.memory_suite.record import record
 
@@ -91,12 +92,13 @@ def main() -> None:
     lines = [
         f"{args.task}, {args.eval_episodes} evaluation episodes per variant, chance {chance:.1f}%",
         "",
-        "| variant | success | vs base |",
+        "| variant | success (95% interval) | vs base |",
         "|---|---|---|",
     ]
     for name, result in results.items():
         delta = "" if base is None else f"{result['success'] - base:+.1f}"
-        lines.append(f"| {name} | {result['success']:.1f}% | {delta} |")
+        low, high = wilson_interval(round(result["success"] * result["episodes"] / 100), result["episodes"])
+        lines.append(f"| {name} | {result['success']:.1f}% [{low:.1f}, {high:.1f}] | {delta} |")
     table = "\n".join(lines)
     (args.output / "results.md").write_text(table + "\n")
     print("\n" + table)

@@ -177,7 +177,7 @@ def test_wilson_interval_and_the_chunk_leak_check():
     low, high = wilson_interval(100, 100)
     assert abs(high - 100.0) < 1e-9 and 96.0 < low < 96.5  # never a zero-width interval at 100%
     for n in (7, 100, 300, 1000):  # the bounds hold the rate itself, also at 0% and 100% (plot error bars)
-        assert wilson_interval(n, n)[1] >= 100.0 and wilson_interval(0, n)[0] <= 0.0
+        assert wilson_interval(n, n)[1] == 100.0 and wilson_interval(0, n)[0] == 0.0
     check_no_chunk_leak(SuiteSettings(), chunk_size=8, ensemble_horizon=5)  # the defaults: cue 4, delay 4
     with pytest.raises(ValueError, match="n_action_steps=8 the chunk planned at step 0"):
         check_no_chunk_leak(SuiteSettings(delay_steps=3), chunk_size=8)

@@ -48,8 +48,9 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    # The interval always holds p; min/max only undo rounding at p = 0 or 1 (e.g. 300/300 -> 99.99999...).
-    return 100 * min(p, centre - half), 100 * max(p, centre + half)
+    # The interval always holds p and lies in [0, 1]; the clamps only undo rounding at p = 0 or 1
+    # (300/300 gave an upper bound of 99.99999...).
+    return 100 * max(0.0, min(p, centre - half)), 100 * min(1.0, max(p, centre + half))
 
 
 def pooled(runs: list[dict]) -> dict:
