@@ -1,18 +1,19 @@
 # Quick start:  make demo  (the memory-vs-no-memory demo on the CPU)   |   make test  (the test suite)
 # Both create .venv/ with Python 3.12 and the packages from PyPI on first use; `make test` also sets up
-# LIBERO (`make libero`), whose end-to-end test runs with the others.
+# LIBERO (`make libero`) and Mikasa-Robo (`make mikasa`), whose end-to-end tests run with the others.
 
 SHELL := /bin/bash
 VENV := .venv
 STAMP := $(VENV)/.installed
 LIBERO_STAMP := $(VENV)/.libero-installed
+MIKASA_STAMP := $(VENV)/.mikasa-installed
 export HF_HUB_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
 export SVT_LOG := 1
 export MUJOCO_GL ?= egl
 
-.PHONY: setup libero demo test lint summary golden performance clean
+.PHONY: setup libero mikasa demo test lint summary golden performance clean
 
 FFMPEG_LIBS := libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4
 EGL_LIBS := libegl1 libegl-mesa0 libgl1-mesa-dri
@@ -55,10 +56,51 @@ $(LIBERO_STAMP): $(STAMP)
 	$(VENV)/bin/python -m lerobot_policy_memoryvla.libero_setup --smoke
 	@touch $@
 
+# Mikasa-Robo for lerobot-eval --env.type=mikasa, offline, on the CPU (ManiSkill3 physics, SAPIEN's Vulkan
+# renderer on Mesa's software driver). The simulator packages go in without their dependency metadata
+# (mikasa-robo-suite pins torch 2.2 and gymnasium 0.29, mani_skill pins mplib, which has no Python 3.12
+# wheel); what they import comes next, pinned. Debian bookworm's lavapipe (Mesa 22.3) cannot render for
+# SAPIEN, so Mesa 25's from bookworm-backports is unpacked into $(VENV)/vulkan (the system's Mesa is left
+# alone); the plugin points VK_ICD_FILENAMES at it when unset. Then a smoke test renders one episode step.
+MIKASA_NO_DEPS := mani_skill==3.0.1 sapien==3.0.3 mikasa-robo-suite==0.0.5 pytorch_kinematics==0.7.6
+MIKASA_DEPS := dacite==1.9.3 h5py==3.16.0 GitPython==3.2.1 tabulate==0.10.0 transforms3d==0.4.2 \
+  trimesh==5.2.5 imageio==2.38.2 imageio-ffmpeg==0.8.2 defusedxml==0.7.1 tyro==1.0.17 lxml==6.2.1 \
+  pyperclip==1.11.0 importlib_resources==7.1.0 ipython==9.19.1 absl-py==2.5.1 pytorch-seed==0.2.0 \
+  arm_pytorch_utilities==0.5.0
+VULKAN = $(realpath $(VENV))/vulkan
+APT_PRIVATE = -o Dir::Etc::SourceList=$(VULKAN)/sources.list -o Dir::Etc::SourceParts=/dev/null \
+  -o Dir::State::Lists=$(VULKAN)/lists -o Dir::Cache=$(VULKAN)/cache -o Debug::NoLocking=1
+
+mikasa: $(MIKASA_STAMP)
+
+$(MIKASA_STAMP): $(STAMP)
+	@if ! ldconfig -p | grep -q 'libvulkan.so.1 '; then \
+	  echo "Installing the Vulkan loader"; \
+	  $(call apt_install,libvulkan1 libllvm15) || \
+	    { echo "SAPIEN renders with Vulkan: install libvulkan1 and libllvm15 (apt-get, as root), then retry." >&2; exit 1; }; \
+	fi
+	$(VENV)/bin/pip install --quiet --no-deps $(MIKASA_NO_DEPS)
+	$(VENV)/bin/pip install --quiet $(MIKASA_DEPS)
+	@if [ ! -f $(VULKAN)/lvp_icd.json ]; then \
+	  command -v apt-get >/dev/null || { echo "Mesa 25's lavapipe comes from Debian's bookworm-backports: needs apt-get." >&2; exit 1; }; \
+	  echo "Unpacking Mesa 25's software Vulkan driver (bookworm-backports) into $(VULKAN)"; \
+	  rm -rf $(VULKAN) && mkdir -p $(VULKAN)/lists/partial $(VULKAN)/cache/archives/partial $(VULKAN)/root && \
+	  echo "deb [signed-by=/usr/share/keyrings/debian-archive-keyring.gpg] http://deb.debian.org/debian bookworm-backports main" > $(VULKAN)/sources.list && \
+	  apt-get $(APT_PRIVATE) update -qq 2>&1 | grep -v unsandboxed; \
+	  (cd $(VULKAN) && apt-get $(APT_PRIVATE) download -qq mesa-vulkan-drivers/bookworm-backports 2>/dev/null) && \
+	  dpkg -x $(VULKAN)/mesa-vulkan-drivers_*.deb $(VULKAN)/root && \
+	  lib=$$(cd $(VULKAN)/root && find "$$PWD" -name libvulkan_lvp.so | head -1) && [ -n "$$lib" ] && \
+	  printf '{"file_format_version": "1.0.0", "ICD": {"library_path": "%s", "api_version": "1.3.0"}}\n' "$$lib" > $(VULKAN)/lvp_icd.json.tmp && \
+	  mv $(VULKAN)/lvp_icd.json.tmp $(VULKAN)/lvp_icd.json && rm -rf $(VULKAN)/lists $(VULKAN)/cache $(VULKAN)/*.deb || \
+	    { echo "Could not fetch mesa-vulkan-drivers from bookworm-backports (see above); a machine with a GPU needs its own Vulkan driver instead." >&2; exit 1; }; \
+	fi
+	$(VENV)/bin/python -m lerobot_policy_memoryvla.mikasa check --smoke
+	@touch $@
+
 demo: $(STAMP)
 	$(VENV)/bin/python examples/memory_demo.py
 
-test: $(STAMP) $(LIBERO_STAMP)
+test: $(STAMP) $(LIBERO_STAMP) $(MIKASA_STAMP)
 	$(VENV)/bin/python -m pytest tests
 
 lint: $(STAMP)

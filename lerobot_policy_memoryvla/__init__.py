@@ -1,10 +1,11 @@
 """MemoryVLA (Shi et al., ICLR 2026) as a LeRobot policy plugin.
 
 Importing the package registers the policy type ``memoryvla`` (config, policy, processor steps), the
-environment type ``memory_suite`` and its Gymnasium tasks.
+environment types ``memory_suite`` (with its Gymnasium tasks) and ``mikasa`` (Mikasa-Robo, which loads
+ManiSkill only when an env is made).
 """
 
-from . import memory_suite
+from . import memory_suite, mikasa
 from .configuration_memoryvla import MemoryVLAConfig
 from .memory_suite import make_memory_env
 from .modeling_memoryvla import MemoryVLAPolicy
@@ -16,4 +17,5 @@ __all__ = [
     "make_memory_env",
     "make_memoryvla_pre_post_processors",
     "memory_suite",
+    "mikasa",
 ]

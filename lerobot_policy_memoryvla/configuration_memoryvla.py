@@ -1,7 +1,7 @@
 """Configuration of the MemoryVLA policy (Shi et al., ICLR 2026).
 
 Every field below is settable from the LeRobot CLIs as ``--policy.<field>=...``. Fields marked "preset"
-default to ``None`` and are filled from :data:`PRESETS` by ``preset`` (``paper``, ``small`` or ``tiny``); a
+default to ``None`` and are filled from :data:`PRESETS` by ``preset`` (``paper``, ``small``, ``cpu`` or ``tiny``); a
 value given explicitly always wins over the preset. After ``__post_init__`` no field is ``None`` any
 more, so a saved ``config.json`` rebuilds exactly the same network without knowing about presets.
 """
@@ -73,6 +73,10 @@ _TINY_LLAMA = {
 }
 
 _TINY_VIT = {"img_size": 64, "patch_size": 16, "embed_dim": 32, "depth": 3, "num_heads": 2}  # 4x4 patch grid
+# 128 px in 16 px patches: an 8x8 grid. Mikasa-Robo's 4 cm cubes cover about 8x8 pixels of its 128 px
+# camera (with the shadow), a quarter of a patch; 8 px patches (the paper's 256 tokens) cost 3.5x the
+# training time on a 2-core CPU (2.7 against 0.75 s per step at batch 16 with the memory demo's windows).
+_CPU_VIT = {"img_size": 128, "patch_size": 16, "embed_dim": 64, "depth": 3, "num_heads": 4}
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Exactly the paper's network: DINOv2 ViT-L/14-reg4 + SigLIP SO400M/14 at 224 px, LLaMA-2-7B,
@@ -132,6 +136,25 @@ PRESETS: dict[str, dict[str, Any]] = {
         "dit_num_heads": 4,
         "dtype": "float32",
     },
+    # The tiny architecture at the resolution of a real simulator's camera (Mikasa-Robo, 128 px) and a
+    # little wider: trains on a 2-core CPU in about an hour. Random init, nothing downloaded.
+    "cpu": {
+        "dino_backbone": "vit_small_patch14_reg4_dinov2",
+        "dino_kwargs": _CPU_VIT,
+        "dino_weights": None,
+        "siglip_backbone": "vit_so400m_patch14_siglip_224",
+        "siglip_kwargs": {**_CPU_VIT, "mlp_ratio": 2.0},
+        "siglip_weights": None,
+        "image_size": 128,
+        "llm_name_or_path": None,
+        "llm_config": _TINY_LLAMA,
+        "tokenizer_max_length": 112,
+        "perceptual_dim": 64,
+        "dit_hidden_size": 128,
+        "dit_depth": 3,
+        "dit_num_heads": 4,
+        "dtype": "float32",
+    },
 }
 
 MEMORY_TYPES = ("both", "cognitive", "perceptual", "none")
@@ -157,7 +180,8 @@ class MemoryVLAConfig(PreTrainedConfig):
     """MemoryVLA: VLM cognition -> Perceptual-Cognitive Memory Bank -> memory-conditioned DiT action expert.
 
     Size presets
-        preset: "paper" (the paper's 8B model), "small" (one 24 GB GPU) or "tiny" (CPU tests/demo).
+        preset: "paper" (the paper's 8B model), "small" (one 24 GB GPU), "cpu" (128 px simulator cameras
+            on a CPU, e.g. Mikasa-Robo) or "tiny" (CPU tests/demo).
             It fills every field documented as "preset" that is left at None.
 
     Vision-language cognition (section 3.2)
@@ -210,10 +234,14 @@ class MemoryVLAConfig(PreTrainedConfig):
             overflows; the merged entry keeps the earlier timestep) or "fifo" (drop the oldest).
         memory_write: what is stored: "raw" working-memory tokens (the authors' code) or the "fused" ones
             (the paper's text).
+        memory_entry_gradient: in training, let the entries written by the window's frames carry gradient,
+            so that a frame's loss also trains the encoders of the earlier frames it retrieved (False: the
+            authors' detached entries; then an encoder learns to represent a cue only from frames whose
+            own action chunk depends on it). Burn-in frames never carry gradient. Not in the paper.
 
     Training with a history window (LeRobot samples single frames in random order)
         memory_window: W frames loaded per sample through the delta indices; the bank is rebuilt through
-            them in temporal order and each frame reads the detached entries of the frames before it.
+            them in temporal order and each frame reads the entries of the frames before it.
         memory_stride: frames between two window entries. None = `n_action_steps` (1 with the action
             ensemble), so that one entry is one model call at inference, in the same timestep unit.
         memory_burn_in: older frames loaded before the window (at `memory_burn_in_stride`) that only fill
@@ -326,6 +354,7 @@ class MemoryVLAConfig(PreTrainedConfig):
     memory_fusion: str = "gate"
     memory_consolidation: str = "merge"
     memory_write: str = "raw"
+    memory_entry_gradient: bool = False
 
     # History-window training.
     memory_window: int = 16
@@ -439,6 +468,11 @@ class MemoryVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"`memory_burn_in` ({self.memory_burn_in}) only fills the memory bank, and memory_type='none' "
                 "has none: set --policy.memory_burn_in=0."
+            )
+        if self.memory_entry_gradient and self.memory_type == "none":
+            raise ValueError(
+                "`memory_entry_gradient` trains through memory entries, and memory_type='none' has none: "
+                "set --policy.memory_entry_gradient=false."
             )
         if self.n_action_steps > self.chunk_size:
             raise ValueError(

@@ -206,10 +206,12 @@ class MemoryStream(nn.Module):
         fusion: str = "gate",
         consolidation: str = "merge",
         write: str = "raw",
+        entry_gradient: bool = False,
     ):
         super().__init__()
         self.dim, self.num_tokens, self.capacity = dim, num_tokens, capacity
         self.consolidation, self.write_fused = consolidation, write == "fused"
+        self.entry_gradient = entry_gradient
         self.retrieval_blocks = nn.ModuleList(RetrievalBlock(dim, num_heads) for _ in range(num_layers))
         self.gate_fusion_blocks = GateFusion(dim) if fusion == "gate" else None
         self.timestep_encoder = TimestepEncoder(dim) if timestep_encoding else None
@@ -244,10 +246,15 @@ class MemoryStream(nn.Module):
             fused = (x + retrieved) / 2
         return torch.where(has_history[:, None, None], fused, x)  # empty history: exactly x
 
+    def _entry(self, x: Tensor) -> Tensor:
+        """What a bank stores of x: detached (the authors' training: history carries no gradient) unless
+        ``entry_gradient``, where a later frame's loss also trains the encoders of the frames it read."""
+        return x if self.entry_gradient else x.detach()
+
     def write(self, bank: MemoryBank, x: Tensor, t: Tensor, write_mask: Tensor) -> MemoryBank:
         """Append x [B, N, D] at timestep t [B] to the rows where write_mask [B] is True, then consolidate."""
         B, L = bank.batch_size, bank.capacity
-        x = x.detach().to(bank.entries.dtype)  # history carries no gradient
+        x = self._entry(x).to(bank.entries.dtype)
         entries = torch.cat([bank.entries, torch.zeros_like(bank.entries[:, :1])], dim=1)  # [B, L+1, N, D]
         times = torch.cat([bank.timesteps, torch.zeros_like(bank.timesteps[:, :1])], dim=1)  # [B, L+1]
         slots = torch.arange(L + 1, device=x.device)
@@ -312,7 +319,9 @@ class MemoryStream(nn.Module):
         first = W - valid.long().sum(1)  # [B] index of the first real frame
         slots = torch.arange(W, device=x.device)
         source = (first[:, None] + slots[None]).clamp(max=W - 1)  # [B, W] frame held by each slot
-        entries = x.detach().gather(1, source[:, :, None, None].expand(-1, -1, *x.shape[2:]))  # [B, W, N, D]
+        entries = self._entry(x).gather(
+            1, source[:, :, None, None].expand(-1, -1, *x.shape[2:])
+        )  # [B, W, N, D]
         times = t.gather(1, source)  # [B, W]
         reader = torch.tensor(frames, device=x.device)  # [S]
         lengths = (reader[None] - first[:, None]).clamp(min=0)  # [B, S] real frames before each reader
@@ -342,6 +351,7 @@ class PerceptualCognitiveMemory(nn.Module):
         fusion: str = "gate",
         consolidation: str = "merge",
         write: str = "raw",
+        entry_gradient: bool = False,
     ):
         super().__init__()
         common = dict(
@@ -352,6 +362,7 @@ class PerceptualCognitiveMemory(nn.Module):
             fusion=fusion,
             consolidation=consolidation,
             write=write,
+            entry_gradient=entry_gradient,
         )
         use_perceptual = memory_type in ("both", "perceptual")
         use_cognitive = memory_type in ("both", "cognitive")
@@ -375,6 +386,7 @@ class PerceptualCognitiveMemory(nn.Module):
             fusion=config.memory_fusion,
             consolidation=config.memory_consolidation,
             write=config.memory_write,
+            entry_gradient=config.memory_entry_gradient,
         )
 
     def empty_state(self, batch_size: int, *, device=None, dtype=None) -> MemoryState:

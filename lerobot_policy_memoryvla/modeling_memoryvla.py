@@ -115,7 +115,8 @@ class MemoryVLA(nn.Module):
         """Diffusion loss of the supervised frames of B history windows of W frames.
 
         The bank starts empty (or at ``state``, the bank a burn-in built) and is built in temporal order;
-        each frame reads the entries of the frames before it (written detached), exactly as W successive
+        each frame reads the entries of the frames before it (written detached unless
+        ``memory_entry_gradient``), exactly as W successive
         inference calls would. When the bank starts empty and cannot consolidate within the window (W <= L,
         raw writes) every frame's bank is known up front and the supervised frames read at once
         (``read_windows``); otherwise the inference memory step scans the frames.

@@ -194,6 +194,30 @@ def test_history_carries_no_gradient():
     assert not bank.entries.requires_grad
 
 
+@pytest.mark.parametrize("parallel", [True, False])
+@pytest.mark.parametrize("entry_gradient", [False, True])
+def test_a_later_frames_loss_reaches_an_earlier_frames_tokens_only_with_entry_gradient(
+    entry_gradient, parallel
+):
+    """Through the scan (merging, capacity 2 < 3 frames) and through the windows read at once."""
+    torch.manual_seed(0)
+    memory = PerceptualCognitiveMemory(
+        D, N, 2 * D, capacity=4 if parallel else 2, entry_gradient=entry_gradient
+    )
+    p = torch.randn(1, 3, N, D, requires_grad=True)
+    c = torch.randn(1, 3, 1, 2 * D, requires_grad=True)
+    t, valid = torch.arange(3.0)[None], torch.ones(1, 3, dtype=torch.bool)
+    if parallel:
+        read_p, read_c = memory.read_windows(p, c, t, valid, [2])
+    else:
+        read_p, read_c, _ = memory.scan(memory.empty_state(1), p, c, t, valid, [2])
+    (read_p.sum() + read_c.sum()).backward()  # the last frame's output only
+    for tokens in (p, c):
+        earlier = tokens.grad[:, :2].abs().sum()
+        assert (earlier > 0) == entry_gradient
+        assert tokens.grad[:, 2].abs().sum() > 0  # its own tokens always
+
+
 @pytest.mark.parametrize("memory_type", ["both", "cognitive", "perceptual", "none"])
 def test_memory_types(memory_type):
     torch.manual_seed(0)

@@ -8,9 +8,9 @@ from functools import partial
 import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
+from ..envs import vector_envs
 from .tasks import DEFAULTS, TASKS, SuiteSettings
 
 
@@ -77,15 +77,8 @@ class MemorySuiteEnv(EnvConfig):
     def create_envs(
         self, n_envs: int, use_async_envs: bool = False
     ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """{task: {0: VectorEnv of n_envs}}; finished sub-envs are frozen as lerobot-eval expects."""
-        envs = {}
-        for name in self.task_names:
-            fns = [freeze_after_episode_end(partial(make_memory_env, name, **self.gym_kwargs))] * n_envs
-            if use_async_envs and n_envs > 1:
-                vec = gym.vector.AsyncVectorEnv(
-                    fns, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP
-                )
-            else:
-                vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
-            envs[name] = {0: vec}
-        return envs
+        return vector_envs(
+            {name: partial(make_memory_env, name, **self.gym_kwargs) for name in self.task_names},
+            n_envs,
+            use_async_envs,
+        )

@@ -88,8 +88,9 @@ def check_no_chunk_leak(suite: SuiteSettings, chunk_size: int, ensemble_horizon:
 
 @dataclass
 class TrainSettings:
-    """lerobot-train settings of the tiny preset on a memory-suite dataset (CPU)."""
+    """lerobot-train settings of a CPU preset (the tiny one unless told) on a recorded dataset."""
 
+    preset: str = "tiny"
     steps: int = 2000
     batch_size: int = 16
     lr: float = 1e-3
@@ -112,7 +113,7 @@ class TrainSettings:
     def arguments(self) -> list[str]:
         policy = {
             "type": "memoryvla",
-            "preset": "tiny",
+            "preset": self.preset,
             "device": "cpu",
             "memory_window": self.memory_window,
             "memory_burn_in": self.memory_burn_in,
@@ -180,14 +181,29 @@ def evaluate(
 
     The evaluation seeds start far from the recorder's, so no evaluated episode was demonstrated.
     """
+    env_args = ["--env.type=memory_suite", f"--env.task={task}"]
+    env_args += [f"--env.{k}={v}" for k, v in suite.task_kwargs().items()]
+    return evaluate_env(checkpoint, env_args, output, clock, episodes, batch_size, seed, policy_overrides)
+
+
+def evaluate_env(
+    checkpoint: Path,
+    env_args: list[str],
+    output: Path,
+    clock: Clock,
+    episodes: int = 100,
+    batch_size: int = 10,
+    seed: int = 100_000,
+    policy_overrides: dict[str, str] | None = None,
+) -> dict:
+    """lerobot-eval of ``checkpoint`` in the env that ``env_args`` (``--env.*`` arguments) describe;
+    returns eval_info.json's ``overall`` block."""
     command = [
         str(BIN / "lerobot-eval"),
         f"--policy.path={checkpoint}",
         "--policy.device=cpu",
         *[f"--policy.{k}={v}" for k, v in (policy_overrides or {}).items()],
-        "--env.type=memory_suite",
-        f"--env.task={task}",
-        *[f"--env.{k}={v}" for k, v in suite.task_kwargs().items()],
+        *env_args,
         f"--eval.n_episodes={episodes}",
         f"--eval.batch_size={batch_size}",
         "--eval.use_async_envs=false",

@@ -6,15 +6,12 @@ python -m lerobot_policy_memoryvla.memory_suite record --task ShellGame --episod
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
-import av
-import datasets
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
-from tqdm import tqdm
 
+from ..recording import image_feature, record_episodes
 from .env_config import make_memory_env
 from .tasks import DEFAULTS, TASKS, SuiteSettings
 
@@ -25,11 +22,7 @@ STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper_left", "gripper_r
 def dataset_features(image_size: int, use_videos: bool = True) -> dict:
     """The dataset schema; the keys are those lerobot-eval produces from the env's observations."""
     return {
-        OBS_IMAGE: {
-            "dtype": "video" if use_videos else "image",
-            "shape": (image_size, image_size, 3),
-            "names": ["height", "width", "channels"],
-        },
+        OBS_IMAGE: image_feature(image_size, use_videos),
         OBS_STATE: {"dtype": "float32", "shape": (8,), "names": STATE_NAMES},
         ACTION: {"dtype": "float32", "shape": (7,), "names": ACTION_NAMES},
     }
@@ -48,48 +41,21 @@ def record(
     """Record ``episodes`` successful expert episodes (seeds ``seed``, ``seed + 1``, ...; failed expert
     episodes are skipped, so the result is deterministic for a seed) with the suite ``settings``, which
     the env that evaluates the trained policy must use too."""
-    # Quiet encoders: SVT-AV1 and FFmpeg would print a banner for every episode. LeRobot restores
-    # FFmpeg's native logger after each encode, so its threshold is raised too.
-    os.environ.setdefault("SVT_LOG", "1")
-    av.logging.set_level(av.logging.ERROR)
-    av.logging.set_libav_level(av.logging.ERROR)
-    datasets.disable_progress_bars()
     env = make_memory_env(task, **settings.task_kwargs())
-    dataset = LeRobotDataset.create(
-        repo_id or f"local/memory_suite_{task.lower().replace('-', '_')}",
-        fps=env.metadata["render_fps"],
-        features=dataset_features(settings.image_size, use_videos),
-        root=root,
-        robot_type="memory_suite",
-        use_videos=use_videos,
-    )
     expert = env.unwrapped
-    bar = tqdm(total=episodes, desc=f"Recording {task}", unit="episode", disable=not progress)
-    episode_seed = seed
-    while dataset.meta.total_episodes < episodes:
-        observation, _ = env.reset(seed=episode_seed)
-        episode_seed += 1
-        frames, done, info = [], False, {}
-        while not done:
-            action = expert.expert_action()
-            frames.append(
-                {
-                    OBS_IMAGE: observation["pixels"],
-                    OBS_STATE: observation["agent_pos"],
-                    ACTION: action,
-                    "task": expert.task_description(),
-                }
-            )
-            observation, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
-        if not info.get("is_success"):
-            continue
-        for frame in frames:
-            dataset.add_frame(frame)
-        dataset.save_episode()
-        bar.update(1)
-    bar.close()
-    dataset.finalize()
+    dataset, _ = record_episodes(
+        env,
+        expert.expert_action,
+        expert.task_description(),
+        root,
+        repo_id or f"local/memory_suite_{task.lower().replace('-', '_')}",
+        dataset_features(settings.image_size, use_videos),
+        "memory_suite",
+        episodes,
+        seed=seed,
+        use_videos=use_videos,
+        progress=progress,
+    )
     env.close()
     return dataset
 

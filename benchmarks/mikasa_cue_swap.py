@@ -1,0 +1,82 @@
+"""Does a Mikasa-Robo RememberColor checkpoint's choice depend on the cue? Swap the cue and see.
+
+For each seed the same layout and phase lengths are played three times, once with each cube colour as the
+target (so only the cue frames differ), with the same sampling noise (``torch.manual_seed`` before each
+episode). A policy that uses its memory ends at a different cube for different cues; one that ignores the
+cue ends at the same place every time. Prints, over the seeds, how often the three endings differ and
+the outcome shares; rolls out in-process with the processors and ``select_action`` lerobot-eval uses.
+
+    python benchmarks/mikasa_cue_swap.py CHECKPOINT [--seeds 20] [--first-seed 4242424242]
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.envs.utils import preprocess_observation
+from lerobot.policies.factory import make_pre_post_processors
+
+from lerobot_policy_memoryvla import MemoryVLAPolicy
+from lerobot_policy_memoryvla.mikasa import make_mikasa_env
+
+TASK = "RememberColor3-VLA-v0"
+
+
+def episode(policy, pre, post, env, seed: int, target: int) -> tuple[np.ndarray, str]:
+    """Play ``seed`` with cube ``target`` as the cue; the final TCP position and the outcome."""
+    torch.manual_seed(0)
+    env.reset(seed=seed)
+    sim = env.unwrapped
+    sim.true_color_indices[:] = target
+    sim._stage()  # show the new cue in the first frame
+    observation = env._observation(sim.get_obs())
+    policy.reset()
+    done, info = False, {"is_success": False}
+    while not done:
+        batch = preprocess_observation(
+            {
+                "pixels": {"top": observation["pixels"]["top"][None]},
+                "agent_pos": observation["agent_pos"][None],
+            }
+        )
+        batch["task"] = [env.task_description()]
+        with torch.inference_mode():
+            action = post(policy.select_action(pre(batch))).numpy()[0]
+        observation, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+    return sim.expert_state()["tcp"].numpy(), env.outcome(bool(info["is_success"]))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--first-seed", type=int, default=4242424242)
+    args = parser.parse_args()
+    policy = MemoryVLAPolicy.from_pretrained(args.checkpoint).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
+    env = make_mikasa_env(TASK)
+    moved, outcomes = 0, Counter()
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
+        ends = []
+        for target in range(3):
+            end, outcome = episode(policy, pre, post, env, seed, target)
+            ends.append(end)
+            outcomes[outcome] += 1
+        spread = max(float(np.linalg.norm(a - b)) for a in ends for b in ends)
+        moved += spread > 0.05  # the endings differ by more than the success radius
+    env.close()
+    n = 3 * args.seeds
+    print(f"{args.checkpoint} ({policy.config.memory_type} memory), {args.seeds} layouts x 3 cues")
+    print(f"endings that move with the cue (> 5 cm apart): {moved} of {args.seeds} layouts")
+    print("outcomes: " + ", ".join(f"{k} {100 * v / n:.0f}%" for k, v in outcomes.most_common()))
+
+
+if __name__ == "__main__":
+    main()
