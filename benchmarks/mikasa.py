@@ -137,17 +137,19 @@ def plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = list(results)
+    names = [name for name in VARIANTS if any(name in results[task] for task in tasks)]
+    width = 0.8 / len(names)
     fig, ax = plt.subplots(figsize=(1.8 + 2.2 * len(tasks), 3.2))
-    for i, name in enumerate(VARIANTS):
+    for i, name in enumerate(names):
         xs, ys, errors = [], [], [[], []]
         for j, task in enumerate(tasks):
             if name in results[task]:
                 r = results[task][name]
-                xs.append(j + (i - 0.5) * 0.35)
+                xs.append(j + (i - (len(names) - 1) / 2) * width)
                 ys.append(r["success"])
                 errors[0].append(r["success"] - r["interval"][0])
                 errors[1].append(r["interval"][1] - r["success"])
-        ax.bar(xs, ys, width=0.35, yerr=errors, capsize=4, label=name)
+        ax.bar(xs, ys, width=width, yerr=errors, capsize=4, label=name)
     for j, task in enumerate(tasks):
         ax.hlines(
             chance(task),
