@@ -11,8 +11,10 @@ import platform
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.envs.utils import preprocess_observation
 
 from lerobot_policy_memoryvla import MemoryVLAConfig, MemoryVLAPolicy
 
@@ -49,6 +51,21 @@ def policy(preset: str = "tiny", device: str = "cpu", seed: int = 0, **overrides
     torch.manual_seed(seed)
     built = MemoryVLAPolicy(config(preset, device, **overrides), load_pretrained_weights=False)
     return built.to(device).eval()
+
+
+def policy_batch(observations: list[dict], tasks: list[str], pre) -> dict:
+    """What lerobot-eval feeds a policy for one observation per env (nested dicts of numpy arrays, as the
+    envs return them): stacked, converted by LeRobot's ``preprocess_observation``, with the task strings,
+    through the policy's preprocessor ``pre``."""
+
+    def stack(values: list):
+        if isinstance(values[0], dict):
+            return {key: stack([value[key] for value in values]) for key in values[0]}
+        return np.stack(values)
+
+    batch = preprocess_observation(stack(observations))
+    batch["task"] = list(tasks)
+    return pre(batch)
 
 
 def without_memory(with_memory: MemoryVLAPolicy, **overrides) -> MemoryVLAPolicy:

@@ -25,8 +25,8 @@ from lerobot_policy_memoryvla.memory_suite.experiment import (
     Clock,
     TrainSettings,
     evaluate_env,
+    pooled,
     train,
-    wilson_interval,
 )
 from lerobot_policy_memoryvla.mikasa.env_config import OUTCOMES
 from lerobot_policy_memoryvla.mikasa.record import record
@@ -97,13 +97,11 @@ def main() -> None:
             overall = json.loads((evaluation / "eval_info.json").read_text())["overall"]
             outcomes = Counter(json.loads(line)["outcome"] for line in outcome_log.read_text().splitlines())
             n = overall["n_episodes"]
-            successes = round(overall["pc_success"] * n / 100)
             results.setdefault(task, {})[name] = {
-                "success": overall["pc_success"],
-                "interval": wilson_interval(successes, n),
-                "episodes": n,
+                **pooled([overall]),
                 "outcomes": {key: 100 * outcomes[key] / n for key in OUTCOMES},
-                "train_steps": settings.steps,
+                # a reused checkpoint may come from a run with other --steps: read what it was trained for
+                "train_steps": json.loads((checkpoint / "train_config.json").read_text())["steps"],
             }
             results_path.write_text(json.dumps(results, indent=2))
     report(results, args.output)

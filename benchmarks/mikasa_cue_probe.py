@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from lerobot.envs.utils import preprocess_observation
+from common import policy_batch
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
@@ -49,13 +49,7 @@ def main() -> None:
     cognitive, perceptual, colour = [], [], []
     for seed in range(args.first_seed, args.first_seed + args.episodes):
         observation, _ = env.reset(seed=seed)
-        batch = preprocess_observation(
-            {
-                "pixels": {"top": observation["pixels"]["top"][None]},
-                "agent_pos": observation["agent_pos"][None],
-            }
-        )
-        batch = pre({**batch, "task": [env.task_description()]})
+        batch = policy_batch([observation], [env.task_description()], pre)
         with torch.inference_mode():
             p, c = policy.model.cognition(
                 batch[policy.config.camera_key],

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from lerobot.envs.utils import preprocess_observation
+from common import policy_batch
 from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_policy_memoryvla import MemoryVLAPolicy
@@ -37,15 +37,9 @@ def episode(policy, pre, post, env, seed: int, target: int) -> tuple[np.ndarray,
     policy.reset()
     done, info = False, {"is_success": False}
     while not done:
-        batch = preprocess_observation(
-            {
-                "pixels": {"top": observation["pixels"]["top"][None]},
-                "agent_pos": observation["agent_pos"][None],
-            }
-        )
-        batch["task"] = [env.task_description()]
+        batch = policy_batch([observation], [env.task_description()], pre)
         with torch.inference_mode():
-            action = post(policy.select_action(pre(batch))).numpy()[0]
+            action = post(policy.select_action(batch)).numpy()[0]
         observation, _, terminated, truncated, info = env.step(action)
         done = terminated or truncated
     return sim.expert_state()["tcp"].numpy(), env.outcome(bool(info["is_success"]))

@@ -19,9 +19,8 @@ import json
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
 import torch
-from lerobot.envs.utils import preprocess_observation
+from common import policy_batch
 from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_policy_memoryvla import MemoryVLAPolicy
@@ -38,10 +37,9 @@ def rollout(policy, pre, post, task: str, seeds: list[int]) -> list[str]:
     outcomes: list[str | None] = [None] * len(envs)
     policy.reset()
     while None in outcomes:
-        batch = preprocess_observation({k: np.stack([o[k] for o in observations]) for k in observations[0]})
-        batch["task"] = [env.unwrapped.task for env in envs]
+        batch = policy_batch(observations, [env.unwrapped.task for env in envs], pre)
         with torch.inference_mode():
-            actions = post(policy.select_action(pre(batch))).numpy()  # [B, 7]
+            actions = post(policy.select_action(batch)).numpy()  # [B, 7]
         for i, env in enumerate(envs):
             if outcomes[i] is not None:  # finished: keeps its last observation, its actions are unused
                 continue

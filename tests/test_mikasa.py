@@ -131,12 +131,7 @@ def test_touching_another_cube_is_a_wrong_cube_failure(env):
     state = env.unwrapped.expert_state()
     other = next(key for key in state["layout"] if key != state["target"])
     for _ in range(25):  # the expert's controller, aimed at a wrong cube
-        state = env.unwrapped.expert_state()
-        action = np.zeros(7, dtype=np.float32)
-        if state["step"] >= state["reveal_step"]:
-            goal = state["layout"][other].numpy() + np.array([0, 0, state["cube_halfsize"] + 0.005])
-            action[:3] = np.clip((goal - state["tcp"].numpy()) / 0.1, -1, 1)
-        _, _, terminated, truncated, info = env.step(action)
+        _, _, terminated, truncated, info = env.step(env.expert_action(cube=other))
         if terminated or truncated:
             break
     assert truncated and not terminated and not info["is_success"]

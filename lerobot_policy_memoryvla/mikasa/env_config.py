@@ -128,20 +128,21 @@ class LeRobotMikasa(gym.Wrapper):
         with open(self.outcome_log, "a") as file:
             file.write(json.dumps(line) + "\n")
 
-    def expert_action(self) -> np.ndarray:
+    def expert_action(self, cube: int | None = None) -> np.ndarray:
         """The scripted expert, from privileged state: still until the cubes appear (the no-op phases),
-        then straight to just above the target cube's centre, slowing down to stop there."""
+        then straight to just above the target cube's centre (or ``cube``'s), slowing down to stop there."""
         if not self._vla:
             raise NotImplementedError(
                 f"No scripted expert for {self.unwrapped.spec.id}; only RememberColor*-VLA-v0."
             )
-        state = self.unwrapped.expert_state()
         action = np.zeros(len(ACTION_NAMES), dtype=np.float32)
-        if state["step"] >= state["reveal_step"]:
-            goal = state["layout"][state["target"]].numpy().copy()
-            goal[2] += state["cube_halfsize"] + 0.005  # fingertips just above the cube
-            # pd_ee_delta_pose moves at most 0.1 m per step for an action of 1.
-            action[:3] = np.clip((goal - state["tcp"].numpy()) / 0.1, -1.0, 1.0)
+        if self._before_reveal():
+            return action
+        state = self.unwrapped.expert_state()
+        goal = state["layout"][state["target"] if cube is None else cube].numpy().copy()
+        goal[2] += state["cube_halfsize"] + 0.005  # fingertips just above the cube
+        # pd_ee_delta_pose moves at most 0.1 m per step for an action of 1.
+        action[:3] = np.clip((goal - state["tcp"].numpy()) / 0.1, -1.0, 1.0)
         return action
 
 

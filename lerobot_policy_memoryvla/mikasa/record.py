@@ -69,8 +69,8 @@ def check_tasks(tasks: list[str] | None = None) -> dict[str, str]:
     from .env_config import available_tasks
     from .tasks import load_task_modules
 
-    report = {f"{name}.py": f"cannot load: {why}" for name, why in load_task_modules().failures.items()}
-    report = {} if tasks else report
+    failures = {} if tasks else load_task_modules().failures
+    report = {f"{name}.py": f"cannot load: {why}" for name, why in failures.items()}
     for task in tasks or available_tasks():
         try:
             env = make_mikasa_env(task)

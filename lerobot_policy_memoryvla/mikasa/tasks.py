@@ -88,6 +88,10 @@ def load_task_modules() -> TaskModules:
             failures[path.stem] = f"{type(error).__name__}: {error}"
             continue
         modules[path.stem] = module
+    if "remember_color" not in modules:
+        raise ImportError(
+            f"{PACKAGE}'s remember_color.py does not run here: {failures.get('remember_color')}"
+        )
     _LOADED = TaskModules(modules, failures)
     _register_vla_tasks(modules["remember_color"])
     return _LOADED
