@@ -5,8 +5,11 @@ record``), lerobot-train the ``cpu`` preset with ``memory_type=both`` (history w
 reaches back to the cue) and ``none`` (no burn-in, which it cannot use), then lerobot-eval each checkpoint
 in ``--env.type=mikasa`` from the benchmark's evaluation seed. Prints a table with 95% Wilson intervals,
 chance and the failure breakdown (success / reached the right cube without stopping there / reached a wrong
-cube first / reached no cube), writes results.json, results.md and a bar plot. Resumable: a dataset,
-checkpoint or evaluation already in ``--output`` is reused.
+cube first / reached no cube) and how often the first cube reached was the target. Each checkpoint is
+also evaluated on the first recorded seeds (``--training-seed-episodes``): a policy that picks the target
+there far more often than on the evaluation seeds has memorised the demonstrations' layouts instead of
+remembering the cue. Writes results.json, results.md and a bar plot. Resumable: a dataset, checkpoint or
+evaluation already in ``--output`` is reused.
 
     python benchmarks/mikasa.py [--tasks RememberColor3-VLA-v0,...] [--steps N] [--output outputs/mikasa]
 
@@ -32,6 +35,7 @@ from lerobot_policy_memoryvla.mikasa.env_config import OUTCOMES
 from lerobot_policy_memoryvla.mikasa.record import record
 
 EVAL_SEED = 4242424242  # the evaluation seed of the Mikasa-Robo benchmark's protocol
+RECORD_SEED = 0  # the first seed of the recorded demonstrations
 # name -> (run tag, policy overrides); the last one is not the authors' training (memory_entry_gradient)
 VARIANTS = {
     "memory": ("both", {"memory_type": "both"}),
@@ -60,6 +64,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=SETTINGS.steps)
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument(
+        "--training-seed-episodes",
+        type=int,
+        default=30,
+        help="also evaluate on the first N recorded seeds (the demonstrations' own layouts); 0 = skip",
+    )
+    parser.add_argument(
         "--variants", default="memory,no memory", help=f"comma-separated, of {list(VARIANTS)}"
     )
     args = parser.parse_args()
@@ -72,7 +82,7 @@ def main() -> None:
         dataset = args.output / f"{slug}_data"
         if not (dataset / "meta" / "info.json").exists():
             clock.log(f"{task}: recording {args.episodes} expert episodes")
-            _, tried = record(task, args.episodes, dataset, repo_id=f"local/{dataset.name}")
+            _, tried = record(task, args.episodes, dataset, repo_id=f"local/{dataset.name}", seed=RECORD_SEED)
             results.setdefault(task, {})["expert"] = {"episodes": args.episodes, "tried": tried}
         for name in [v.strip() for v in args.variants.split(",")]:
             tag, overrides = VARIANTS[name]
@@ -87,30 +97,49 @@ def main() -> None:
             if not checkpoint.exists():
                 clock.log(f"{task}: training '{name}' ({settings.steps} steps)")
                 train(dataset, run, settings, clock)
-            evaluation = args.output / f"eval_{slug}_{tag}"
-            outcome_log = evaluation.parent / f"{evaluation.name}_outcomes.jsonl"
-            if not (evaluation / "eval_info.json").exists():
-                clock.log(f"{task}: evaluating '{name}' on {args.eval_episodes} episodes")
-                outcome_log.unlink(missing_ok=True)
-                env_args = ["--env.type=mikasa", f"--env.task={task}", f"--env.outcome_log={outcome_log}"]
-                evaluate_env(checkpoint, env_args, evaluation, clock, args.eval_episodes, seed=EVAL_SEED)
-            overall = json.loads((evaluation / "eval_info.json").read_text())["overall"]
-            outcomes = Counter(json.loads(line)["outcome"] for line in outcome_log.read_text().splitlines())
-            n = overall["n_episodes"]
-            results.setdefault(task, {})[name] = {
-                **pooled([overall]),
-                "outcomes": {key: 100 * outcomes[key] / n for key in OUTCOMES},
-                # a reused checkpoint may come from a run with other --steps: read what it was trained for
-                "train_steps": json.loads((checkpoint / "train_config.json").read_text())["steps"],
-            }
+            row = evaluate(
+                checkpoint, task, args.output / f"eval_{slug}_{tag}", args.eval_episodes, EVAL_SEED, clock
+            )
+            if args.training_seed_episodes:  # the recorded seeds: how much of the choice is memorised
+                row["training seeds"] = evaluate(
+                    checkpoint,
+                    task,
+                    args.output / f"eval_{slug}_{tag}_training_seeds",
+                    args.training_seed_episodes,
+                    RECORD_SEED,
+                    clock,
+                )
+            # a reused checkpoint may come from a run with other --steps: read what it was trained for
+            row["train_steps"] = json.loads((checkpoint / "train_config.json").read_text())["steps"]
+            results.setdefault(task, {})[name] = row
             results_path.write_text(json.dumps(results, indent=2))
     report(results, args.output)
 
 
+def evaluate(checkpoint: Path, task: str, output: Path, episodes: int, seed: int, clock: Clock) -> dict:
+    """lerobot-eval of ``checkpoint`` on ``episodes`` episodes from ``seed`` (reused when already there):
+    success with its interval, the outcome shares, and how often the first cube reached was the target."""
+    outcome_log = output.parent / f"{output.name}_outcomes.jsonl"
+    if not (output / "eval_info.json").exists():
+        clock.log(f"{task}: evaluating {checkpoint.parents[2].name} on {episodes} episodes from seed {seed}")
+        outcome_log.unlink(missing_ok=True)
+        env_args = ["--env.type=mikasa", f"--env.task={task}", f"--env.outcome_log={outcome_log}"]
+        evaluate_env(checkpoint, env_args, output, clock, episodes, seed=seed)
+    overall = json.loads((output / "eval_info.json").read_text())["overall"]
+    outcomes = Counter(json.loads(line)["outcome"] for line in outcome_log.read_text().splitlines())
+    reached = outcomes["success"] + outcomes["right cube"] + outcomes["wrong cube"]
+    return {
+        **pooled([overall]),
+        "outcomes": {key: 100 * outcomes[key] / overall["n_episodes"] for key in OUTCOMES},
+        "right of reached": 100 * (reached - outcomes["wrong cube"]) / max(reached, 1),
+    }
+
+
 def report(results: dict, output: Path) -> None:
     lines = [
-        "| task | variant | success (95% interval) | episodes | right cube, not held | wrong cube | no cube | chance |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | variant | success (95% interval) | episodes | right cube, not held | wrong cube | no cube "
+        "| target of the cubes reached | chance | training seeds: success, target of reached |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, row in results.items():
         for name in VARIANTS:
@@ -118,9 +147,16 @@ def report(results: dict, output: Path) -> None:
                 continue
             r, o = row[name], row[name]["outcomes"]
             low, high = r["interval"]
+            seen = r.get("training seeds")
+            memorised = (
+                f"{seen['success']:.0f}%, {seen['right of reached']:.0f}% ({seen['episodes']} episodes)"
+                if seen
+                else "-"
+            )
             lines.append(
                 f"| {task} | {name} | {r['success']:.1f}% [{low:.1f}, {high:.1f}] | {r['episodes']} | "
-                f"{o['right cube']:.1f}% | {o['wrong cube']:.1f}% | {o['no cube']:.1f}% | {chance(task):.1f}% |"
+                f"{o['right cube']:.1f}% | {o['wrong cube']:.1f}% | {o['no cube']:.1f}% | "
+                f"{r.get('right of reached', float('nan')):.0f}% | {chance(task):.1f}% | {memorised} |"
             )
     table = "\n".join(lines)
     (output / "results.md").write_text(table + "\n")

@@ -1,10 +1,17 @@
-"""Is the Mikasa-Robo RememberColor cue in a checkpoint's working-memory tokens? A linear probe.
+"""Where does a Mikasa-Robo RememberColor checkpoint lose the cue? Linear probes before and after memory.
 
-Encodes the first frame of many episodes (the cue: the target cube alone in the centre) with the
-checkpoint's VLM, exactly as at inference, and fits a ridge classifier from the cognitive token and from
-the perceptual tokens to the cue's colour (the first 2/3 of the episodes), scored on the rest. High
-accuracy means the colour reaches the bank's entries; then a policy that ignores the cue
-(``mikasa_cue_swap.py``) loses it in retrieval, fusion or the action expert, not in the encoders.
+Two places, each probed with a ridge classifier fitted on the first 2/3 of the episodes and scored on the
+rest:
+
+* the cue frame (the target cube alone in the centre), encoded by the checkpoint's VLM exactly as at
+  inference: is the colour in the cognitive token and in the perceptual tokens, i.e. in what the bank
+  stores?
+* the first model call after the reveal (all cubes shown, the arm not moved yet), reached by rolling the
+  policy out with ``select_action`` as lerobot-eval does: the current tokens cannot tell the target (every
+  cube is in view), so the colour or the target's place (left / middle / right) in the *fused* tokens can
+  only come from what retrieval read from the bank.
+
+High on the cue frame and at chance after fusion means the cue is stored but not retrieved.
 
     python benchmarks/mikasa_cue_probe.py CHECKPOINT [--episodes 120] [--first-seed 5000]
 """
@@ -35,6 +42,49 @@ def ridge_accuracy(x: np.ndarray, y: np.ndarray, n_train: int, penalty: float = 
     return float(((x[n_train:] @ weights).argmax(1) == y[n_train:]).mean())
 
 
+def cue_tokens(policy, batch) -> dict[str, np.ndarray]:
+    """The working-memory tokens of one frame (the VLM only, no memory step)."""
+    with torch.inference_mode():
+        p, c = policy.model.cognition(
+            batch[policy.config.camera_key], batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+        )  # [1, N_p, d_p], [1, 1, d_c]
+    return {"cognitive token": c[0, 0].numpy(), "perceptual tokens": p[0].flatten().numpy()}
+
+
+def choice_tokens(policy, pre, post, env, observation) -> dict[str, np.ndarray]:
+    """Roll the policy out up to its first model call after the reveal; that call's tokens before and
+    after the memory step."""
+    calls = []
+    memory_step = policy.model.memory.forward
+
+    def recording_step(state, p, c, t, write_mask=None):
+        fused_p, fused_c, state = memory_step(state, p, c, t, write_mask)
+        calls.append({"p": p, "c": c, "fused p": fused_p, "fused c": fused_c})
+        return fused_p, fused_c, state
+
+    policy.model.memory.forward = recording_step
+    try:
+        sim = env.unwrapped
+        while True:
+            revealed = sim.expert_state()["step"] >= sim.expert_state()["reveal_step"]
+            n_calls = len(calls)
+            batch = policy_batch([observation], [env.task_description()], pre)
+            with torch.inference_mode():
+                action = post(policy.select_action(batch)).numpy()[0]
+            if revealed and len(calls) > n_calls:
+                call = calls[-1]
+                break
+            observation, *_ = env.step(action)
+    finally:
+        policy.model.memory.forward = memory_step
+    return {
+        "current cognitive token": call["c"][0, 0].numpy(),
+        "current perceptual tokens": call["p"][0].flatten().numpy(),
+        "fused cognitive token": call["fused c"][0, 0].numpy(),
+        "fused perceptual tokens": call["fused p"][0].flatten().numpy(),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -44,28 +94,39 @@ def main() -> None:
     parser.add_argument("--first-seed", type=int, default=5000)
     args = parser.parse_args()
     policy = MemoryVLAPolicy.from_pretrained(args.checkpoint).eval()
-    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
     env = make_mikasa_env("RememberColor3-VLA-v0")
-    cognitive, perceptual, colour = [], [], []
+    features: dict[str, dict[str, list]] = {"cue frame": {}, "first call after the reveal": {}}
+    colour, place = [], []
     for seed in range(args.first_seed, args.first_seed + args.episodes):
+        torch.manual_seed(0)
         observation, _ = env.reset(seed=seed)
-        batch = policy_batch([observation], [env.task_description()], pre)
-        with torch.inference_mode():
-            p, c = policy.model.cognition(
-                batch[policy.config.camera_key],
-                batch[OBS_LANGUAGE_TOKENS],
-                batch[OBS_LANGUAGE_ATTENTION_MASK],
-            )  # [1, N_p, d_p], [1, 1, d_c]
-        perceptual.append(p[0].flatten().float().numpy())
-        cognitive.append(c[0, 0].float().numpy())
-        colour.append(env.unwrapped.expert_state()["target"])
+        policy.reset()
+        state = env.unwrapped.expert_state()
+        colour.append(state["target"])
+        lateral = {key: float(position[1]) for key, position in state["layout"].items()}
+        place.append(sorted(lateral, key=lateral.get).index(state["target"]))  # 0 = smallest y
+        frames = {
+            "cue frame": cue_tokens(policy, policy_batch([observation], [env.task_description()], pre)),
+            "first call after the reveal": choice_tokens(policy, pre, post, env, observation),
+        }
+        for frame, tokens in frames.items():
+            for name, x in tokens.items():
+                features[frame].setdefault(name, []).append(x)
     env.close()
-    y, n_train = np.array(colour), 2 * args.episodes // 3
-    print(f"{args.checkpoint}: cue frames of {args.episodes} episodes, probe trained on {n_train}")
-    for name, x in (("cognitive token", cognitive), ("perceptual tokens", perceptual)):
-        x = np.stack(x)
-        accuracy = ridge_accuracy(x, y, n_train)
-        print(f"  {name} ({x.shape[1]} features): {100 * accuracy:.0f}% of {len(y) - n_train} (chance 33%)")
+    n_train = 2 * args.episodes // 3
+    print(
+        f"{args.checkpoint} ({policy.config.memory_type} memory): {args.episodes} episodes from seed "
+        f"{args.first_seed}, probes fitted on {n_train}, scored on {args.episodes - n_train} (chance 33%)"
+    )
+    for frame, tokens in features.items():
+        print(f"  {frame}:")
+        for name, x in tokens.items():
+            x = np.stack(x).astype(np.float64)
+            scores = [f"colour {100 * ridge_accuracy(x, np.array(colour), n_train):.0f}%"]
+            if frame != "cue frame":
+                scores.append(f"target's place {100 * ridge_accuracy(x, np.array(place), n_train):.0f}%")
+            print(f"    {name} ({x.shape[1]} features): " + ", ".join(scores))
 
 
 if __name__ == "__main__":
