@@ -53,6 +53,15 @@ def policy(preset: str = "tiny", device: str = "cpu", seed: int = 0, **overrides
     return built.to(device).eval()
 
 
+def load_checkpoint(path: Path) -> tuple[MemoryVLAPolicy, object, object]:
+    """A saved policy in eval mode with its saved pre- and postprocessor, as lerobot-eval loads them."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    loaded = MemoryVLAPolicy.from_pretrained(path).eval()
+    pre, post = make_pre_post_processors(loaded.config, pretrained_path=str(path))
+    return loaded, pre, post
+
+
 def policy_batch(observations: list[dict], tasks: list[str], pre) -> dict:
     """What lerobot-eval feeds a policy for one observation per env (nested dicts of numpy arrays, as the
     envs return them): stacked, converted by LeRobot's ``preprocess_observation``, with the task strings,

@@ -23,11 +23,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import policy_batch
-from lerobot.policies.factory import make_pre_post_processors
+from common import load_checkpoint, policy_batch
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from lerobot_policy_memoryvla import MemoryVLAPolicy
 from lerobot_policy_memoryvla.mikasa import make_mikasa_env
 
 
@@ -66,7 +64,8 @@ def choice_tokens(policy, pre, post, env, observation) -> dict[str, np.ndarray]:
     try:
         sim = env.unwrapped
         while True:
-            revealed = sim.expert_state()["step"] >= sim.expert_state()["reveal_step"]
+            state = sim.expert_state()
+            revealed = state["step"] >= state["reveal_step"]
             n_calls = len(calls)
             batch = policy_batch([observation], [env.task_description()], pre)
             with torch.inference_mode():
@@ -93,8 +92,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=120)
     parser.add_argument("--first-seed", type=int, default=5000)
     args = parser.parse_args()
-    policy = MemoryVLAPolicy.from_pretrained(args.checkpoint).eval()
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
+    policy, pre, post = load_checkpoint(args.checkpoint)
     env = make_mikasa_env("RememberColor3-VLA-v0")
     features: dict[str, dict[str, list]] = {"cue frame": {}, "first call after the reveal": {}}
     colour, place = [], []

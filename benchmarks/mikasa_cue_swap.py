@@ -17,10 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import policy_batch
-from lerobot.policies.factory import make_pre_post_processors
+from common import load_checkpoint, policy_batch
 
-from lerobot_policy_memoryvla import MemoryVLAPolicy
 from lerobot_policy_memoryvla.mikasa import make_mikasa_env
 
 TASK = "RememberColor3-VLA-v0"
@@ -53,8 +51,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--first-seed", type=int, default=4242424242)
     args = parser.parse_args()
-    policy = MemoryVLAPolicy.from_pretrained(args.checkpoint).eval()
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
+    policy, pre, post = load_checkpoint(args.checkpoint)
     env = make_mikasa_env(TASK)
     moved, outcomes = 0, Counter()
     for seed in range(args.first_seed, args.first_seed + args.seeds):

@@ -20,10 +20,8 @@ from collections import Counter
 from pathlib import Path
 
 import torch
-from common import policy_batch
-from lerobot.policies.factory import make_pre_post_processors
+from common import load_checkpoint, policy_batch
 
-from lerobot_policy_memoryvla import MemoryVLAPolicy
 from lerobot_policy_memoryvla.memory_suite import TASKS, make_memory_env
 from lerobot_policy_memoryvla.memory_suite.experiment import wilson_interval
 
@@ -63,8 +61,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the counts here")
     args = parser.parse_args()
 
-    policy = MemoryVLAPolicy.from_pretrained(args.checkpoint).eval()
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
+    policy, pre, post = load_checkpoint(args.checkpoint)
     seeds = list(range(args.seed, args.seed + args.episodes))
     counts = Counter()
     for start in range(0, len(seeds), args.batch_size):
