@@ -12,8 +12,11 @@ rest:
   only come from what retrieval read from the bank.
 
 High on the cue frame and at chance after fusion means the cue is stored but not retrieved.
+``--name-target colour|place`` gives every frame the instruction that names the target that way (for the
+checkpoints of ``benchmarks/mikasa_oracle.py``): then the current cognitive token can hold the answer too.
 
     python benchmarks/mikasa_cue_probe.py CHECKPOINT [--episodes 120] [--first-seed 5000]
+        [--name-target colour|place]
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import numpy as np
 import torch
 from common import load_checkpoint, policy_batch
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from mikasa_oracle import target_instruction
 
 from lerobot_policy_memoryvla.mikasa import make_mikasa_env
 
@@ -49,7 +53,7 @@ def cue_tokens(policy, batch) -> dict[str, np.ndarray]:
     return {"cognitive token": c[0, 0].numpy(), "perceptual tokens": p[0].flatten().numpy()}
 
 
-def choice_tokens(policy, pre, post, env, observation) -> dict[str, np.ndarray]:
+def choice_tokens(policy, pre, post, env, observation, instruction: str) -> dict[str, np.ndarray]:
     """Roll the policy out up to its first model call after the reveal; that call's tokens before and
     after the memory step."""
     calls = []
@@ -67,7 +71,7 @@ def choice_tokens(policy, pre, post, env, observation) -> dict[str, np.ndarray]:
             state = sim.expert_state()
             revealed = state["step"] >= state["reveal_step"]
             n_calls = len(calls)
-            batch = policy_batch([observation], [env.task_description()], pre)
+            batch = policy_batch([observation], [instruction], pre)
             with torch.inference_mode():
                 action = post(policy.select_action(batch)).numpy()[0]
             if revealed and len(calls) > n_calls:
@@ -91,6 +95,9 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("--episodes", type=int, default=120)
     parser.add_argument("--first-seed", type=int, default=5000)
+    parser.add_argument(
+        "--name-target", choices=("colour", "place"), help="instructions that name the target this way"
+    )
     args = parser.parse_args()
     policy, pre, post = load_checkpoint(args.checkpoint)
     env = make_mikasa_env("RememberColor3-VLA-v0")
@@ -104,9 +111,12 @@ def main() -> None:
         colour.append(state["target"])
         lateral = {key: float(position[1]) for key, position in state["layout"].items()}
         place.append(sorted(lateral, key=lateral.get).index(state["target"]))  # 0 = smallest y
+        instruction = (
+            target_instruction(env, args.name_target) if args.name_target else env.task_description()
+        )
         frames = {
-            "cue frame": cue_tokens(policy, policy_batch([observation], [env.task_description()], pre)),
-            "first call after the reveal": choice_tokens(policy, pre, post, env, observation),
+            "cue frame": cue_tokens(policy, policy_batch([observation], [instruction], pre)),
+            "first call after the reveal": choice_tokens(policy, pre, post, env, observation, instruction),
         }
         for frame, tokens in frames.items():
             for name, x in tokens.items():
@@ -114,7 +124,9 @@ def main() -> None:
     env.close()
     n_train = 2 * args.episodes // 3
     print(
-        f"{args.checkpoint} ({policy.config.memory_type} memory): {args.episodes} episodes from seed "
+        f"{args.checkpoint} ({policy.config.memory_type} memory"
+        + (f", target named by its {args.name_target}" if args.name_target else "")
+        + f"): {args.episodes} episodes from seed "
         f"{args.first_seed}, probes fitted on {n_train}, scored on {args.episodes - n_train} (chance 33%)"
     )
     for frame, tokens in features.items():

@@ -211,8 +211,10 @@ class MemoryVLAConfig(PreTrainedConfig):
         freeze_vision_backbones / freeze_llm: exclude those parameters from training (the paper trains
             everything).
         pretrained_vlm: a MemoryVLA checkpoint (folder or hub id, e.g. made by ``convert openvla`` or
-            ``convert cogact``) whose vision backbones, projector and LLM initialise a fresh policy: the
-            paper's starting points (OpenVLA-7B for LIBERO, CogACT-Large for Bridge/Fractal). Used only when
+            ``convert cogact``) whose vision backbones, SE bottleneck, projector and LLM initialise a fresh
+            policy: the paper's starting points (OpenVLA-7B for LIBERO, CogACT-Large for Bridge/Fractal;
+            their conversions hold the converter's init of the SE bottleneck), or a trained MemoryVLA
+            checkpoint of the same size (e.g. one trained without memory). Used only when
             a policy is built fresh, and then instead of `dino_weights`/`siglip_weights`/`llm_name_or_path`.
         pretrained_action_expert: likewise for the DiT action expert (``convert cogact``: CogACT's DiT, with
             MemoryVLA's perception attention freshly initialised).

@@ -35,13 +35,11 @@ from .memory import MemoryState, PerceptualCognitiveMemory
 from .processor_memoryvla import check_saved_processors
 from .validation import check_camera_image, check_finite
 
-# What each starting-point field of the config initialises (state-dict prefixes of the policy).
+# What each starting-point field of the config initialises (state-dict prefixes of the policy). The VLM
+# includes the SE bottleneck: trained in a MemoryVLA checkpoint, the converter's own init in a CogACT or
+# OpenVLA conversion (which has none), so a converted starting point changes nothing there.
 _STARTING_POINTS = {
-    "pretrained_vlm": (
-        "model.cognition.vision_backbone.",
-        "model.cognition.projector.",
-        "model.cognition.llm.",
-    ),
+    "pretrained_vlm": ("model.cognition.",),
     "pretrained_action_expert": ("model.action_expert.",),
 }
 _HUB_KWARGS = ("revision", "cache_dir", "force_download", "proxies", "token", "local_files_only")

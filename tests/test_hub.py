@@ -145,22 +145,11 @@ def test_a_fresh_policy_starts_from_converted_vlm_and_action_expert(converted_co
     )
     torch.manual_seed(1)
     fresh = MemoryVLAPolicy(config, load_pretrained_weights=True).state_dict()
-    loaded = [
-        k
-        for k in fresh
-        if k.startswith(
-            (
-                "model.cognition.llm.",
-                "model.cognition.projector.",
-                "model.cognition.vision_backbone.",
-                "model.action_expert.",
-            )
-        )
-    ]
-    assert len(loaded) > 100
+    loaded = [k for k in fresh if k.startswith(("model.cognition.", "model.action_expert."))]
+    assert len(loaded) > 100 and any(k.startswith("model.cognition.per_compr.") for k in loaded)
     for key in loaded:
         torch.testing.assert_close(fresh[key], source[key], rtol=0, atol=0, msg=key)
-    # The memory and the SE bottleneck are not part of either starting point: they keep this policy's init.
+    # The memory is part of neither starting point: it keeps this policy's init.
     key = "model.memory.cog_mem_bank.retrieval_blocks.0.q_proj.weight"
     assert not torch.equal(fresh[key], source[key])
     # The tokenizer comes with the VLM.
