@@ -77,6 +77,18 @@ def policy_batch(observations: list[dict], tasks: list[str], pre) -> dict:
     return pre(batch)
 
 
+def play_episode(policy, pre, post, env, observation: dict, instruction: str) -> bool:
+    """Run one env (a single LeRobot gym env, already reset) to the episode's end with ``select_action``
+    as lerobot-eval calls it; returns ``info["is_success"]`` of the last step."""
+    done, success = False, False
+    while not done:
+        with torch.inference_mode():
+            action = post(policy.select_action(policy_batch([observation], [instruction], pre)))
+        observation, _, terminated, truncated, info = env.step(action.numpy()[0])
+        done, success = terminated or truncated, bool(info["is_success"])
+    return success
+
+
 def without_memory(with_memory: MemoryVLAPolicy, **overrides) -> MemoryVLAPolicy:
     """The same network and weights with memory_type=none (the memory modules left out)."""
     none = policy(with_memory.config.preset, str(with_memory.config.device), memory_type="none", **overrides)

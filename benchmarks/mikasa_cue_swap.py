@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import load_checkpoint, policy_batch
+from common import load_checkpoint, play_episode
 
 from lerobot_policy_memoryvla.mikasa import make_mikasa_env
 
@@ -33,14 +33,8 @@ def episode(policy, pre, post, env, seed: int, target: int) -> tuple[np.ndarray,
     sim._stage()  # show the new cue in the first frame
     observation = env._observation(sim.get_obs())
     policy.reset()
-    done, info = False, {"is_success": False}
-    while not done:
-        batch = policy_batch([observation], [env.task_description()], pre)
-        with torch.inference_mode():
-            action = post(policy.select_action(batch)).numpy()[0]
-        observation, _, terminated, truncated, info = env.step(action)
-        done = terminated or truncated
-    return sim.expert_state()["tcp"].numpy(), env.outcome(bool(info["is_success"]))
+    success = play_episode(policy, pre, post, env, observation, env.task_description())
+    return sim.expert_state()["tcp"].numpy(), env.outcome(success)
 
 
 def main() -> None:

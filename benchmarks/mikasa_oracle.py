@@ -32,7 +32,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
-from common import load_checkpoint, policy_batch
+from common import load_checkpoint, play_episode
 from mikasa import EVAL_SEED, RECORD_SEED, SETTINGS
 
 from lerobot_policy_memoryvla.memory_suite.experiment import Clock, train, wilson_interval
@@ -116,12 +116,7 @@ def rollout(checkpoint: Path, episodes: int, seed: int, naming: str) -> Counter:
         observation, _ = env.reset(seed=episode_seed)
         policy.reset()
         torch.manual_seed(episode_seed)  # the sampling noise: reruns give the same outcomes
-        instruction, done, success = target_instruction(env, naming), False, False
-        while not done:
-            with torch.inference_mode():
-                action = post(policy.select_action(policy_batch([observation], [instruction], pre)))
-            observation, _, terminated, truncated, info = env.step(action.numpy()[0])
-            done, success = terminated or truncated, info["is_success"]
+        success = play_episode(policy, pre, post, env, observation, target_instruction(env, naming))
         outcomes[env.outcome(success)] += 1
     env.close()
     return outcomes
