@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from common import load_checkpoint, policy_batch
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
-from mikasa_oracle import target_instruction
+from mikasa_oracle import target_instruction, target_place
 
 from lerobot_policy_memoryvla.mikasa import make_mikasa_env
 
@@ -109,8 +109,7 @@ def main() -> None:
         policy.reset()
         state = env.unwrapped.expert_state()
         colour.append(state["target"])
-        lateral = {key: float(position[1]) for key, position in state["layout"].items()}
-        place.append(sorted(lateral, key=lateral.get).index(state["target"]))  # 0 = smallest y
+        place.append(target_place(state))
         instruction = (
             target_instruction(env, args.name_target) if args.name_target else env.task_description()
         )

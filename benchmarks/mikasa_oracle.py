@@ -40,9 +40,13 @@ from lerobot_policy_memoryvla.mikasa import make_mikasa_env
 from lerobot_policy_memoryvla.mikasa.env_config import OUTCOMES
 
 TASK = "RememberColor3-VLA-v0"
-
-
 PLACES = ("right", "middle", "left")  # by the cube's lateral position y, as the robot faces the table
+
+
+def target_place(state: dict) -> int:
+    """Index into PLACES of the target in an ``expert_state()``: its rank by lateral position (0 = least y)."""
+    lateral = {key: float(position[1]) for key, position in state["layout"].items()}
+    return sorted(lateral, key=lateral.get).index(state["target"])
 
 
 def target_instruction(env, naming: str = "colour") -> str:
@@ -51,8 +55,7 @@ def target_instruction(env, naming: str = "colour") -> str:
     if naming == "colour":
         name = env.unwrapped.COLOR_MAPPING[state["target"]][0].lower()  # 0.0.5: key -> (name, RGBA)
     else:
-        lateral = {key: float(position[1]) for key, position in state["layout"].items()}
-        name = PLACES[sorted(lateral, key=lateral.get).index(state["target"])]
+        name = PLACES[target_place(state)]
     return f"Touch the {name} cube."
 
 
