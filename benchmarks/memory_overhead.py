@@ -37,7 +37,7 @@ def full_bank(memory, batch: int, device: str, num_tokens: int, p_dim: int, c_di
             torch.randn(batch, num_tokens, p_dim, device=device),
             torch.randn(batch, 1, c_dim, device=device),
         )
-        _, _, state = memory(state, p, c, torch.full((batch,), float(step), device=device))
+        _, _, state = memory.step(state, p, c, torch.full((batch,), float(step), device=device))
     return state
 
 
@@ -76,7 +76,7 @@ def main() -> None:
         t = torch.full((B,), 100.0, device=dev)
 
         def memory_step():
-            return memory(state, p_tokens, c_token, t)
+            return memory.step(state, p_tokens, c_token, t)
 
         def sample():
             return expert.sample(

@@ -57,14 +57,13 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> dict
     """Roll the policy out up to its first model call after the reveal; that call's tokens before and
     after the memory step."""
     calls = []
-    memory_step = policy.model.memory.forward
 
-    def recording_step(state, p, c, t, write_mask=None):
-        fused_p, fused_c, state = memory_step(state, p, c, t, write_mask)
-        calls.append({"p": p, "c": c, "fused p": fused_p, "fused c": fused_c})
-        return fused_p, fused_c, state
+    def record(module, args, output):  # the memory's forward over one inference call (one frame)
+        _, p, c, *_ = args
+        fused_p, fused_c, _ = output
+        calls.append({"p": p[:, 0], "c": c[:, 0], "fused p": fused_p[:, 0], "fused c": fused_c[:, 0]})
 
-    policy.model.memory.forward = recording_step
+    hook = policy.model.memory.register_forward_hook(record)
     try:
         sim = env.unwrapped
         while True:
@@ -79,7 +78,7 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> dict
                 break
             observation, *_ = env.step(action)
     finally:
-        policy.model.memory.forward = memory_step
+        hook.remove()
     return {
         "current cognitive token": call["c"][0, 0].numpy(),
         "current perceptual tokens": call["p"][0].flatten().numpy(),

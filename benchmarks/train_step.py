@@ -4,8 +4,11 @@
   memory_type=none with a window of 1, at equal supervised frames (1 window of 16 frames vs 16 windows of 1),
   timed at the tiny preset and counted in FLOPs at the paper's dimensions (memory read + DiT loss by torch's
   FLOP counter, the VLM by formula: 3 x 2 x parameters x tokens for forward + backward);
+  the same window after the default burn-in (memory_length = 16 older frames through the VLM and the
+  memory without gradients: a VLM forward, 2 x parameters x tokens, per burn-in frame);
   frames through the VLM per supervised frame, also for windows that start before the episode (padded).
-* data loading: a local video LeRobotDataset read with the policy's window (16 frames at stride 8):
+* data loading: a local video LeRobotDataset read with the policy's frames (the default burn-in of 16 and a
+  window of 16, at stride 8):
   decoded frames/s per worker, which decoder LeRobot picked, and the workers one GPU needs at the paper's
   32 frames per step and the authors' 4 s per step.
 Targets: cost with memory <= 1.15x without, VLM passes per supervised frame 1.0, loading not the bound.
@@ -36,7 +39,8 @@ PAPER_FRAMES_PER_STEP, PAPER_SECONDS_PER_STEP = 32, 4.0  # per GPU; the authors'
 
 
 def training_batch(pol, windows: int, padded: int = 0) -> dict[str, torch.Tensor]:
-    cfg, W = pol.config, pol.config.memory_window
+    cfg = pol.config
+    W = cfg.memory_burn_in + cfg.memory_window  # frames loaded per sample
     device = cfg.device
     pad = torch.zeros(windows, W, dtype=torch.bool, device=device)
     pad[:, :padded] = True
@@ -63,10 +67,12 @@ def step(pol, batch):
     return info
 
 
-def paper_flops_per_supervised_frame() -> tuple[float, float]:
-    """(with memory, without) FLOPs of one supervised frame's training step, forward + backward, at the
-    paper's dimensions: the memory read of a 16-frame window and the DiT loss (4 noise draws) counted by
-    torch's FLOP counter, the VLM by formula (3 x 2 x parameters x tokens)."""
+def paper_flops_per_supervised_frame() -> tuple[float, float, float]:
+    """(with memory, without, the default burn-in's share) FLOPs of one supervised frame's training step,
+    forward + backward, at the paper's dimensions: the memory read of a 16-frame window and the DiT loss
+    (4 noise draws) counted by torch's FLOP counter, the VLM by formula (3 x 2 x parameters x tokens); the
+    burn-in of memory_length frames per window of 16: VLM forwards (2 x parameters x tokens) and a memory
+    step each, counted with the bank full."""
     cfg = config("paper")
     torch.manual_seed(0)
     memory = PerceptualCognitiveMemory.from_config(cfg, 256)
@@ -75,7 +81,7 @@ def paper_flops_per_supervised_frame() -> tuple[float, float]:
     c = torch.randn(1, WINDOW, 1, cfg.cognitive_dim, requires_grad=True)
     t, valid = torch.arange(WINDOW, dtype=torch.float32)[None], torch.ones(1, WINDOW, dtype=torch.bool)
     with FlopCounterMode(display=False) as counter:
-        fused_p, fused_c = memory.read_windows(p, c, t, valid, list(range(WINDOW)))
+        fused_p, fused_c, _ = memory(None, p, c, t, valid)  # the window's frames, read at once
         (fused_p.sum() + fused_c.sum()).backward()
     memory_per_frame = counter.get_total_flops() / WINDOW
     with FlopCounterMode(display=False) as counter:
@@ -90,7 +96,11 @@ def paper_flops_per_supervised_frame() -> tuple[float, float]:
             + counts["llm"] * (1 + 256 + PROMPT_TOKENS)
         )
     )
-    return vlm_per_frame + memory_per_frame + expert_per_frame, vlm_per_frame + expert_per_frame
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        memory(None, p, c, t, valid)  # a burn-in frame's memory step costs at most a window read
+    burn_in_per_frame = cfg.memory_burn_in / WINDOW * (vlm_per_frame / 3 + counter.get_total_flops() / WINDOW)
+    with_memory = vlm_per_frame + memory_per_frame + expert_per_frame
+    return with_memory, vlm_per_frame + expert_per_frame, burn_in_per_frame
 
 
 def loading(args, episodes: int) -> dict:
@@ -112,12 +122,13 @@ def loading(args, episodes: int) -> dict:
         for i in range(items):
             dataset[(i * 37) % len(dataset)]
         elapsed = time.perf_counter() - start
-        frames_per_s = items * WINDOW / elapsed
-        needed = PAPER_FRAMES_PER_STEP / PAPER_SECONDS_PER_STEP
+        loaded = len(cfg.observation_delta_indices)  # burn-in + window frames per sample
+        frames_per_s = items * loaded / elapsed
+        needed = PAPER_FRAMES_PER_STEP * loaded / WINDOW / PAPER_SECONDS_PER_STEP
         return {
             "decoder": backend,
             "decoded frames/s per worker": frames_per_s,
-            "frames/s one GPU needs (32 per 4 s step)": needed,
+            "frames/s one GPU needs (32 supervised per 4 s step, with the burn-in's)": needed,
             "workers needed per GPU": max(1, int(-(-needed // frames_per_s))),
         }
 
@@ -131,15 +142,18 @@ def main() -> None:
     args = p.parse_args()
     rows = []
     common = {"fps": 10.0, "augment_images": False}
-    with_memory = policy("tiny", args.device, memory_window=WINDOW, n_action_steps=8, **common).train()
+    memory = {"memory_window": WINDOW, "n_action_steps": 8, **common}
+    with_memory = policy("tiny", args.device, memory_burn_in=0, **memory).train()
+    with_burn_in = policy("tiny", args.device, **memory).train()  # the default: memory_length frames
     no_memory = policy("tiny", args.device, memory_type="none", memory_window=1, **common).train()
     for name, pol, windows, padded in (
         ("memory, window 16", with_memory, 1, 0),
         ("no memory, window 1", no_memory, WINDOW, 0),
         ("memory, window 16, first 8 slots padded", with_memory, 2, 8),
+        (f"memory, window 16, default burn-in ({with_burn_in.config.memory_burn_in})", with_burn_in, 1, 0),
     ):
         batch = training_batch(pol, windows, padded)
-        supervised = int((~batch["observation.image_is_pad"]).sum())
+        supervised = int((~batch["observation.image_is_pad"][:, pol.config.memory_burn_in :]).sum())
         with autocast(args):
             info = step(pol, batch)
             t = seconds(lambda pol=pol, batch=batch: step(pol, batch), args.repeats, args.device)
@@ -150,7 +164,8 @@ def main() -> None:
             "ms per supervised frame": 1e3 * t / supervised,
         })  # fmt: skip
     tiny_ratio = rows[0]["ms per supervised frame"] / rows[1]["ms per supervised frame"]
-    flops_with, flops_without = paper_flops_per_supervised_frame()
+    burn_in_ratio = rows[3]["ms per supervised frame"] / rows[0]["ms per supervised frame"]
+    flops_with, flops_without, flops_burn_in = paper_flops_per_supervised_frame()
     report(
         "train_step",
         args,
@@ -159,6 +174,8 @@ def main() -> None:
         paper_gflop_per_supervised_frame_memory=flops_with / 1e9,
         paper_gflop_per_supervised_frame_none=flops_without / 1e9,
         paper_cost_ratio_memory_over_none=flops_with / flops_without,
+        tiny_cost_ratio_default_burn_in_over_window_alone=burn_in_ratio,
+        paper_cost_ratio_default_burn_in_over_window_alone=(flops_with + flops_burn_in) / flops_with,
         vlm_frames_per_supervised_frame_padded=rows[2]["VLM frames per supervised frame"],
         **loading(args, args.episodes),
     )

@@ -1,5 +1,5 @@
 """The converter's dry-run accounting for the five published checkpoint kinds, at the paper's sizes,
-from their key lists (../shared/data/official_checkpoint_keys.json): no download, no tensors.
+from their key lists (tests/artifacts/official_checkpoint_keys.json): no download, no tensors.
 
     .venv/bin/python examples/official_key_accounting.py [--keys PATH] [--details]
 """
@@ -21,7 +21,7 @@ from lerobot_policy_memoryvla.convert import (
     infer_config,
 )
 
-DEFAULT_KEYS = Path(__file__).resolve().parents[2] / "shared" / "data" / "official_checkpoint_keys.json"
+DEFAULT_KEYS = Path(__file__).resolve().parents[1] / "tests" / "artifacts" / "official_checkpoint_keys.json"
 
 
 def main() -> None:

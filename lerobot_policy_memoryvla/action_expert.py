@@ -59,7 +59,7 @@ class DiTBlock(nn.Module):
         self.norm1 = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
         self.attn = Attention(hidden_size, num_heads=num_heads, qkv_bias=True)
         if perception_attention:
-            self.norm3 = nn.LayerNorm(hidden_size)
+            self.norm3 = nn.LayerNorm(hidden_size, eps=1e-6)  # affine, unlike norm1/norm2
             self.per_attn = nn.MultiheadAttention(hidden_size, num_heads, batch_first=True)
         else:
             self.norm3 = self.per_attn = None

@@ -157,6 +157,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
+# The paper's random resized crop keeps this fraction of the image's area (aspect 1); evaluation crops the
+# centre of the same area.
+AUGMENT_CROP_AREA = 0.9
+
 MEMORY_TYPES = ("both", "cognitive", "perceptual", "none")
 FUSION_TYPES = ("gate", "add")
 CONSOLIDATION_TYPES = ("merge", "fifo")
@@ -247,12 +251,15 @@ class MemoryVLAConfig(PreTrainedConfig):
         memory_stride: frames between two window entries. None = `n_action_steps` (1 with the action
             ensemble), so that one entry is one model call at inference, in the same timestep unit.
         memory_burn_in: older frames loaded before the window (at `memory_burn_in_stride`) that only fill
-            the bank: they pass the VLM and the memory step without gradients and get no loss. With
-            burn_in + window > memory_length the training bank overflows and consolidates, as the inference
-            bank does once an episode is longer than L model calls; 0 = the window alone (the bank starts
-            empty at the window's first frame). Without it the first frames of a window are supervised
-            with a bank that lacks everything before the window, which inference never sees: on the memory
-            suite that alone kept memory at 77% instead of 100% (README, the demo). Needs a memory.
+            the bank: they pass the VLM and the memory step without gradients and get no loss. None (the
+            default) = `memory_length` with memory, 0 without: the window's first frame then reads a bank of
+            as many entries as a mid-episode inference call does, and the training bank overflows and
+            consolidates as the inference bank does once an episode is longer than L model calls. 0 = the
+            window alone (the bank starts empty at the window's first frame, and a window of W <= L frames
+            never consolidates): the first frames of a window are then supervised with a bank that lacks
+            everything before the window, which inference never sees; on the memory suite that alone kept
+            memory at 77% instead of 100% (README, the demo). The burn-in frames cost a VLM forward each
+            (no backward): `python benchmarks/train_step.py` measures the step cost. Needs a memory.
         memory_burn_in_stride: frames between two burn-in entries; None = `memory_stride`. A coarser stride
             reaches further back for the same cost.
         loss_frames: "all" supervises the action chunk of every frame of the window (the authors' group
@@ -265,7 +272,8 @@ class MemoryVLAConfig(PreTrainedConfig):
             authors' group loader draws whole trajectories). Both need the episode lengths, which the policy
             reads from the dataset metadata that lerobot-train passes (`make_policy(ds_meta=...)`).
         augment_images: the paper's augmentation (random resized crop of 90% area, brightness, contrast,
-            saturation, hue), training only.
+            saturation, hue), training only. A model trained with it is evaluated on the centre crop of the
+            same area (the authors' evaluation; the preprocessor's ``memoryvla_center_crop`` step).
         augment_scope: "window" draws one augmentation per window and applies it to all of its frames (the
             camera does not jump within a history); "frame" draws one per frame (the authors' loader).
         fps: dataset frame rate, used to turn sample timestamps into frame indices. None = taken from the
@@ -361,7 +369,7 @@ class MemoryVLAConfig(PreTrainedConfig):
     # History-window training.
     memory_window: int = 16
     memory_stride: int | None = None
-    memory_burn_in: int = 0
+    memory_burn_in: int | None = None
     memory_burn_in_stride: int | None = None
     loss_frames: str = "all"
     loss_weighting: str = "frames"
@@ -459,6 +467,8 @@ class MemoryVLAConfig(PreTrainedConfig):
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
         if self.memory_stride is None:
             self.memory_stride = 1 if self.action_ensemble else self.n_action_steps
+        if self.memory_burn_in is None:
+            self.memory_burn_in = 0 if self.memory_type == "none" else self.memory_length
         if self.memory_burn_in_stride is None:
             self.memory_burn_in_stride = self.memory_stride
         for name in ("memory_stride", "memory_burn_in_stride"):

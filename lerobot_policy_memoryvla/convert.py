@@ -10,9 +10,10 @@ SOURCE is a run folder (``checkpoints/*.pt``, optionally ``config.yaml``/``confi
 The rename maps below are the only place that knows the authors' key names. Every source key is mapped,
 dropped on purpose (with the reason) or reported as unexpected; every key of our network is filled from
 the source, fresh on purpose (with the reason) or reported as missing; shapes are compared before any
-tensor is read. ``--dry-run`` stops after that accounting: it reads key names and shapes only (the
-``.pt`` is memory-mapped, never loaded), so a 33 GB checkpoint is checked in seconds on a small machine.
-A real conversion streams the memory-mapped tensors into ``model.safetensors``.
+tensor is read. The tokenizer is loaded and checked against the LLM before anything is written.
+``--dry-run`` stops there: it reads key names and shapes only (the ``.pt`` is memory-mapped, never
+loaded), so a 33 GB checkpoint is checked in seconds on a small machine. A real conversion streams the
+memory-mapped tensors into ``model.safetensors``.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from .cognition import PerceptualCompression
 from .configuration_memoryvla import MemoryVLAConfig
 from .memory import PerceptualCognitiveMemory
 from .modeling_memoryvla import MemoryVLA
+from .processor_memoryvla import MemoryVLAPromptTokenizerStep, make_memoryvla_pre_post_processors
 
 SOURCES = ("memoryvla", "cogact", "openvla")
 # The published checkpoint kinds, as named in the key lists of official_checkpoint_keys.json -> source type.
@@ -228,6 +230,15 @@ class Checkpoint:
     config: dict[str, Any]  # the run's config.yaml / config.json, flattened; {} when absent
     statistics: dict[str, Any] | None  # dataset_statistics.json
     origin: str
+    tokenizer: Path | None = None  # a folder of the source that holds a tokenizer (HF files)
+
+
+# Files that make a folder a tokenizer transformers can load.
+_TOKENIZER_FILES = ("tokenizer.json", "tokenizer.model", "tokenizer_config.json")
+
+
+def _tokenizer_folder(folder: Path) -> Path | None:
+    return folder if any((folder / name).is_file() for name in _TOKENIZER_FILES) else None
 
 
 def _flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
@@ -292,6 +303,7 @@ def open_checkpoint(source: str | Path) -> Checkpoint:
         config=_read_run_config(run),
         statistics=json.loads(statistics_file.read_text()) if statistics_file.is_file() else None,
         origin=str(path),
+        tokenizer=_tokenizer_folder(run),
     )
 
 
@@ -316,6 +328,7 @@ def _open_safetensors_folder(folder: Path) -> Checkpoint:
         config=_read_run_config(folder),
         statistics=json.loads(statistics_file.read_text()) if statistics_file.is_file() else None,
         origin=str(folder),
+        tokenizer=_tokenizer_folder(folder),
     )
 
 
@@ -334,8 +347,50 @@ def _download(repo_id: str) -> Path:
 
 # DiT heads of the published sizes (hidden -> heads); CogACT-S/B/L and MemoryVLA's DiT-L.
 _DIT_HEADS = {384: 4, 768: 12, 1024: 16}
-# Run-config names of the authors' code that set one of our fields.
-_RUN_CONFIG_FIELDS = {"mem_length": "memory_length", "repeated_diffusion_steps": "repeated_diffusion_steps"}
+# Run-config names of the authors' code that set one of our fields (the tensors cannot tell them), and how
+# their values translate: consolidation "tome" (token merging) is our "merge".
+_RUN_CONFIG_FIELDS: dict[str, tuple[str, Callable[[Any], Any]]] = {
+    "mem_length": ("memory_length", int),
+    "repeated_diffusion_steps": ("repeated_diffusion_steps", int),
+    "update_fused": ("memory_write", lambda fused: "fused" if fused else "raw"),
+    "consolidate_type": ("memory_consolidation", {"tome": "merge", "fifo": "fifo"}.__getitem__),
+}
+# Run-config names that the tensors also determine: a run config that contradicts them is an error.
+_RUN_CONFIG_CHECKS = {
+    "fusion_type": "memory_fusion",
+    "use_timestep_pe": "memory_timestep_encoding",
+    "retrieval_layers": "n_retrieval_layers",
+}
+
+
+def run_config_value(config: dict[str, Any], name: str) -> Any:
+    """The value of ``name`` in a flattened run config, at the top level or nested (``vla.mem_length``);
+    None when absent. Two different values under different parents are an error."""
+    values = {repr(v): v for k, v in config.items() if k == name or k.endswith(f".{name}")}
+    if len(values) > 1:
+        raise ValueError(f"The run config sets {name!r} to several values: {sorted(values)}.")
+    return next(iter(values.values()), None)
+
+
+def _from_run_config(config: dict[str, Any], inferred: dict[str, Any]) -> dict[str, Any]:
+    """Our fields that the run config sets; checks it against what the tensors determined."""
+    fields = {}
+    for name, (ours, translate) in _RUN_CONFIG_FIELDS.items():
+        value = run_config_value(config, name)
+        if value is None:
+            continue
+        try:
+            fields[ours] = translate(value)
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"The run config's {name}={value!r} has no MemoryVLA equivalent.") from error
+    for name, ours in _RUN_CONFIG_CHECKS.items():
+        value = run_config_value(config, name)
+        if value is not None and ours in inferred and value != inferred[ours]:
+            raise ValueError(
+                f"The run config says {name}={value!r}, but the checkpoint's tensors hold {ours}="
+                f"{inferred[ours]!r}: the config.yaml/config.json beside the checkpoint is not its own."
+            )
+    return fields
 
 
 def _count(shapes: dict, pattern: str) -> int:
@@ -372,9 +427,7 @@ def infer_config(
         inferred["memory_fusion"] = (
             "gate" if "cog_mem_bank.gate_fusion_blocks.proj.weight" in shapes else "add"
         )
-    from_run = {
-        ours: checkpoint.config[k] for k, ours in _RUN_CONFIG_FIELDS.items() if k in checkpoint.config
-    }
+    from_run = _from_run_config(checkpoint.config, inferred)
     overrides = {k: v for k, v in inferred.items() if k not in ("llm_config", "action_dim")} | from_run
     assumed = {}
     if "dit_hidden_size" in inferred:
@@ -427,21 +480,28 @@ def _fresh_tensors(config: MemoryVLAConfig, keys: list[str], seed: int) -> dict[
     return out
 
 
-def lerobot_stats(statistics: dict[str, Any] | None, dataset_key: str | None) -> dict | None:
-    """The action statistics of one dataset of ``dataset_statistics.json``, in LeRobot's layout."""
+def pick_dataset_key(statistics: dict[str, Any] | None, dataset_key: str | None) -> str | None:
+    """Which dataset of ``dataset_statistics.json`` the checkpoint is for: ``dataset_key``, or the only one."""
     if statistics is None:
-        return None
+        return dataset_key
     if dataset_key is None:
         if len(statistics) != 1:
             raise ValueError(
                 f"dataset_statistics.json has several datasets {sorted(statistics)}: choose one with --dataset-key."
             )
-        dataset_key = next(iter(statistics))
+        return next(iter(statistics))
     if dataset_key not in statistics:
         raise KeyError(
             f"--dataset-key {dataset_key!r} is not in dataset_statistics.json ({sorted(statistics)})."
         )
-    action = statistics[dataset_key]["action"]
+    return dataset_key
+
+
+def lerobot_stats(statistics: dict[str, Any] | None, dataset_key: str | None) -> dict | None:
+    """The action statistics of one dataset of ``dataset_statistics.json``, in LeRobot's layout."""
+    if statistics is None:
+        return None
+    action = statistics[pick_dataset_key(statistics, dataset_key)]["action"]
     return {
         "action": {
             k: np.asarray(action[k], dtype=np.float32) for k in ("mean", "std", "min", "max", "q01", "q99")
@@ -468,9 +528,13 @@ def convert(
     log(accounting.report())
     if not accounting.ok:
         raise ConversionError(accounting)
+    # The processors, with the tokenizer (which may have to be fetched), before any tensor is written.
+    stats = lerobot_stats(checkpoint.statistics, dataset_key)
+    pipelines = make_memoryvla_pre_post_processors(config, dataset_stats=stats)
+    check_tokenizer(pipelines[0], config)
+    log(f"tokenizer: {config.tokenizer_name_or_path or 'the built-in byte-level one'}")
     if dry_run:
         return accounting
-    stats = lerobot_stats(checkpoint.statistics, dataset_key)
     tensors = {}
     for key, (ours, rule) in accounting.mapped.items():
         value = checkpoint.read(key)
@@ -480,9 +544,7 @@ def convert(
     output.mkdir(parents=True, exist_ok=True)
     save_file(tensors, output / "model.safetensors")  # streams the memory-mapped tensors
     config._save_pretrained(output)
-    from .processor_memoryvla import make_memoryvla_pre_post_processors
-
-    for pipeline in make_memoryvla_pre_post_processors(config, dataset_stats=stats):
+    for pipeline in pipelines:
         pipeline.save_pretrained(output)
     log(f"wrote {output} ({sum(v.numel() for v in tensors.values()) / 1e6:.1f}M parameters)")
     if stats is None:
@@ -490,6 +552,17 @@ def convert(
             "no dataset_statistics.json: the processors hold no action statistics; fine-tune on a dataset first."
         )
     return accounting
+
+
+def check_tokenizer(preprocessor, config: MemoryVLAConfig) -> None:
+    """The prompt tokenizer fits the LLM: every id it can produce has a row in the embedding."""
+    step = next(s for s in preprocessor.steps if isinstance(s, MemoryVLAPromptTokenizerStep))
+    rows = int(config.llm_config["vocab_size"])
+    if step.vocab_size > rows:
+        raise ValueError(
+            f"The tokenizer {config.tokenizer_name_or_path!r} has {step.vocab_size} tokens but the checkpoint's "
+            f"LLM embeds {rows}: it is not this model's tokenizer (pass the right one with --tokenizer)."
+        )
 
 
 class ConversionError(RuntimeError):
@@ -505,6 +578,20 @@ class ConversionError(RuntimeError):
             else "",
         ]
         super().__init__("Conversion refused: " + "; ".join(p for p in problems if p))
+
+
+# What a converted MemoryVLA checkpoint sends to the env for the dataset's gripper values (the RLDS convention
+# of the authors' data: 0 closed, 1 open), by the dataset it was trained on (a substring of its key in
+# dataset_statistics.json): LeRobot's LIBERO env closes at +1 and opens at -1 (the authors' LIBERO client
+# maps 1 -> -1 and 0 -> +1); SimplerEnv's WidowX opens at +1 and closes at -1. Other datasets (Fractal: the
+# Google robot's SimplerEnv controller is not a simple mapping) keep the dataset's values.
+GRIPPER_ENV_VALUES = {"libero": (1.0, -1.0), "bridge": (-1.0, 1.0)}
+
+
+def default_gripper_env_values(source: str, dataset_key: str | None) -> tuple[float, float] | None:
+    if source != "memoryvla" or dataset_key is None:
+        return None
+    return next((v for name, v in GRIPPER_ENV_VALUES.items() if name in dataset_key.lower()), None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -533,16 +620,31 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         nargs=2,
         metavar=("LOW", "HIGH"),
-        help="values sent to the env for a gripper at the low / high end of the dataset range; default for "
-        "memoryvla: 1 -1 (the authors' 0 closed / 1 open -> LeRobot's LIBERO env, +1 closes, -1 opens); "
+        help="values sent to the env for a gripper at the low / high end of the dataset range (the authors' "
+        "data: 0 closed, 1 open). Default for memoryvla, by --dataset-key: LIBERO 1 -1 (LeRobot's LIBERO env "
+        "closes at +1), Bridge -1 1 (SimplerEnv's WidowX opens at +1), others the dataset's own values; "
         "cogact/openvla: the dataset's own values (their processors are replaced by fine-tuning)",
     )
     parser.add_argument("--dataset-key", help="which dataset of dataset_statistics.json normalises actions")
-    parser.add_argument("--tokenizer", help="tokenizer folder or hub id (default: the preset's)")
+    parser.add_argument(
+        "--tokenizer", help="tokenizer folder or hub id (default: the source folder's own, else the preset's)"
+    )
     parser.add_argument("--memory-length", type=int, help="bank capacity L, when the run config lacks it")
+    parser.add_argument(
+        "--timestep-spacing",
+        choices=("leading", "trailing"),
+        help="DDIM timesteps; default for memoryvla/cogact: the authors' 'leading' (90, 80, ..., 0), for "
+        "openvla (a new DiT) this project's default",
+    )
+    parser.add_argument(
+        "--clip-sample",
+        action=argparse.BooleanOptionalAction,
+        help="clip each predicted clean chunk to [-1, 1]; default for memoryvla/cogact: off, as the authors",
+    )
     args = parser.parse_args(argv)
 
     checkpoint = open_checkpoint(args.source)
+    dataset_key = pick_dataset_key(checkpoint.statistics, args.dataset_key)
     options = {
         "preset": args.preset,
         "image_key": args.camera_key,
@@ -551,23 +653,31 @@ def main(argv: list[str] | None = None) -> int:
         "gripper_env_values": (
             tuple(args.gripper_env_values)
             if args.gripper_env_values is not None
-            else (1.0, -1.0)
-            if args.source_type == "memoryvla"
-            else None
+            else default_gripper_env_values(args.source_type, dataset_key)
         ),
         "converted_from": f"{args.source_type}:{args.source}",
     }
-    if args.tokenizer:
-        options["tokenizer_name_or_path"] = args.tokenizer
+    trained_dit = args.source_type in ("memoryvla", "cogact")  # sampled with the authors' DDIM
+    if args.timestep_spacing or trained_dit:
+        options["timestep_spacing"] = args.timestep_spacing or "leading"
+    if args.clip_sample is not None or trained_dit:
+        options["clip_sample"] = bool(args.clip_sample)
+    tokenizer = args.tokenizer or checkpoint.tokenizer
+    if tokenizer:
+        options["tokenizer_name_or_path"] = str(tokenizer)
     if args.memory_length:
         options["memory_length"] = args.memory_length
+    print(
+        f"gripper for {dataset_key or 'an unnamed dataset'}: the dataset's low / high values are sent as "
+        f"{options['gripper_env_values'] or 'themselves'}"
+    )
     base = MemoryVLAConfig(**options)
     base.input_features = {
         args.camera_key: PolicyFeature(FeatureType.VISUAL, (3, args.image_size, args.image_size))
     }
     base.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
     try:
-        convert(args.source_type, checkpoint, args.output, base, args.dataset_key, dry_run=args.dry_run)
+        convert(args.source_type, checkpoint, args.output, base, dataset_key, dry_run=args.dry_run)
     except ConversionError as error:
         print(error, file=sys.stderr)
         return 1

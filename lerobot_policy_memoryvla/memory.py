@@ -3,8 +3,8 @@
 State is data, modules are stateless: :class:`MemoryBank` holds one stream's entries for B independent
 rows (one per env) as fixed-size tensors plus a length per row; :class:`MemoryStream` maps
 ``(bank, current tokens, timestep) -> (fused tokens, new bank)``; :class:`PerceptualCognitiveMemory`
-runs the two streams. The very same ``forward`` serves one inference call and one frame of the training
-scan over a history window.
+runs the two streams. One memory step (``PerceptualCognitiveMemory.step``) serves an inference call and
+each frame of the training scan over a history window; ``forward`` runs it over the frames of a call.
 """
 
 from __future__ import annotations
@@ -395,14 +395,47 @@ class PerceptualCognitiveMemory(nn.Module):
 
         return MemoryState(perceptual=bank(self.per_mem_bank), cognitive=bank(self.cog_mem_bank))
 
-    def read_windows(
+    def forward(
+        self,
+        state: MemoryState | None,
+        p: Tensor,
+        c: Tensor,
+        t: Tensor,
+        valid: Tensor | None = None,
+        frames: list[int] | None = None,
+    ) -> tuple[Tensor | None, Tensor | None, MemoryState | None]:
+        """The memory over the F frames of B histories, in temporal order: an inference call is one frame,
+        a training window W frames, a burn-in its frames without outputs. Every use of the memory's weights
+        goes through here, because FSDP gathers a wrapped module's sharded parameters only inside its forward.
+
+        Args:
+            state: the banks before the first frame, or None for empty banks when the state after the last
+                frame is not needed (a training window without burn-in). Then, when no bank can consolidate
+                within the frames (see ``MemoryStream.window_banks``), the frames read all at once instead of
+                scanning; the result is the same.
+            p: [B, F, N_p, d_p] and c: [B, F, 1, d_c] working-memory tokens.  t: [B, F] their timesteps.
+            valid: [B, F] bool, False for padding frames (never written); default all True.
+            frames: the S frames whose fused tokens are returned; default all F.
+        Returns:
+            p~ [B, S, N_p, d_p] and c~ [B, S, 1, d_c] (None for no frames), and the state after the last
+            frame (None when ``state`` was None).
+        """
+        B, F = p.shape[:2]
+        valid = torch.ones(B, F, dtype=torch.bool, device=p.device) if valid is None else valid
+        frames = list(range(F)) if frames is None else frames
+        if state is not None:
+            return self._scan(state, p, c, t, valid, frames)
+        at_once = self._read_at_once(p, c, t, valid, frames)
+        if at_once is not None:
+            return *at_once, None
+        fused_p, fused_c, _ = self._scan(self.empty_state(B, device=p.device), p, c, t, valid, frames)
+        return fused_p, fused_c, None
+
+    def _read_at_once(
         self, p: Tensor, c: Tensor, t: Tensor, valid: Tensor, frames: list[int]
     ) -> tuple[Tensor, Tensor] | None:
-        """What the frames ``frames`` of B history windows read, in one batched step instead of a scan over
-        the W frames, when the banks are known without it (see ``MemoryStream.window_banks``); else None.
-
-        p: [B, W, N_p, d_p], c: [B, W, 1, d_c], t / valid: [B, W]. Returns p~ [B, S, N_p, d_p], c~ [B, S, 1, d_c].
-        """
+        """What the frames ``frames`` of B histories that start with empty banks read, in one batched step,
+        when the banks are known without the scan (see ``MemoryStream.window_banks``); else None."""
         B, S = valid.shape[0], len(frames)
         out = []
         for stream, x in ((self.per_mem_bank, p), (self.cog_mem_bank, c)):
@@ -416,20 +449,15 @@ class PerceptualCognitiveMemory(nn.Module):
             out.append(stream.read(banks, readers.flatten(0, 1)).unflatten(0, (B, S)))
         return out[0], out[1]
 
-    def scan(
+    def _scan(
         self, state: MemoryState, p: Tensor, c: Tensor, t: Tensor, valid: Tensor, frames: list[int]
     ) -> tuple[Tensor | None, Tensor | None, MemoryState]:
-        """The memory step over the F frames of B histories in temporal order, from ``state``.
-
-        p: [B, F, N_p, d_p], c: [B, F, 1, d_c], t / valid: [B, F] (padded frames are not written).
-        Returns what the frames ``frames`` read, p~ [B, S, N_p, d_p] and c~ [B, S, 1, d_c] (None for no
-        frames), and the state after the last frame.
-        """
+        """The memory step, frame after frame from ``state`` (arguments as ``forward``)."""
         fused_p, fused_c = [], []
         for k in range(valid.shape[1]):
             if k not in frames and not valid[:, k].any():
                 continue  # a step that writes no row and whose result is not needed changes nothing
-            p_k, c_k, state = self(state, p[:, k], c[:, k], t[:, k], valid[:, k])
+            p_k, c_k, state = self.step(state, p[:, k], c[:, k], t[:, k], valid[:, k])
             if k in frames:
                 fused_p.append(p_k)
                 fused_c.append(c_k)
@@ -437,10 +465,10 @@ class PerceptualCognitiveMemory(nn.Module):
             return None, None, state
         return torch.stack(fused_p, dim=1), torch.stack(fused_c, dim=1), state
 
-    def forward(
+    def step(
         self, state: MemoryState, p: Tensor, c: Tensor, t: Tensor, write_mask: Tensor | None = None
     ) -> tuple[Tensor, Tensor, MemoryState]:
-        """One memory step.
+        """One memory step: the same for an inference call and for each frame of a training scan.
 
         Args:
             state: banks of the B rows.

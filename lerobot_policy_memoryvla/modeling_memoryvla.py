@@ -27,8 +27,13 @@ from torchvision.transforms import RandomResizedCrop
 
 from .action_expert import ActionExpert
 from .cognition import DinoSigLIPBackbone, VisionLanguageCognition, build_featurizer, build_llm
-from .configuration_memoryvla import MemoryVLAConfig, chunk_index_table
-from .distributed import lazy_parameters, loads_weights_elsewhere, materialise_lazily
+from .configuration_memoryvla import AUGMENT_CROP_AREA, MemoryVLAConfig, chunk_index_table
+from .distributed import (
+    fp32_fsdp_reductions_and_buffers,
+    lazy_parameters,
+    loads_weights_elsewhere,
+    materialise_lazily,
+)
 from .ensemble import EnsembleState
 from .hub import checkpoint_file, model_card, read_eval_info
 from .memory import MemoryState, PerceptualCognitiveMemory
@@ -114,10 +119,9 @@ class MemoryVLA(nn.Module):
 
         The bank starts empty (or at ``state``, the bank a burn-in built) and is built in temporal order;
         each frame reads the entries of the frames before it (written detached unless
-        ``memory_entry_gradient``), exactly as W successive
-        inference calls would. When the bank starts empty and cannot consolidate within the window (W <= L,
-        raw writes) every frame's bank is known up front and the supervised frames read at once
-        (``read_windows``); otherwise the inference memory step scans the frames.
+        ``memory_entry_gradient``), exactly as W successive inference calls would (the memory's
+        ``forward``: the inference memory step over the frames, or all frames at once when the bank starts
+        empty and cannot consolidate within the window).
 
         Args:
             p: [B, W, N_p, d_p] and c: [B, W, 1, d_c] working-memory tokens of every frame.
@@ -128,16 +132,9 @@ class MemoryVLA(nn.Module):
         Returns:
             [B, S] loss per supervised frame (0 for padded ones).
         """
-        B, W = valid.shape
-        # At once when no bank consolidates.
-        fused = self.memory.read_windows(p, c, t, valid, supervised) if state is None else None
-        if fused is not None:
-            fused_p, fused_c = fused[0].flatten(0, 1), fused[1].flatten(0, 1)  # [B*S, ...]
-        else:  # the scan: the memory step of inference, frame after frame
-            if state is None:
-                state = self.memory.empty_state(B, device=p.device)  # fp32 entries, as at inference
-            fused_p, fused_c, _ = self.memory.scan(state, p, c, t, valid, frames=supervised)
-            fused_p, fused_c = fused_p.flatten(0, 1), fused_c.flatten(0, 1)  # [B*S, ...]
+        B = valid.shape[0]
+        fused_p, fused_c, _ = self.memory(state, p, c, t, valid, frames=supervised)  # [B, S, ...]
+        fused_p, fused_c = fused_p.flatten(0, 1), fused_c.flatten(0, 1)  # [B*S, ...]
         # The action expert sees real frames only; padded slots before the episode start get loss 0.
         real = valid[:, supervised].flatten().nonzero().squeeze(1)  # [S'] of B*S
         loss = self.action_expert.loss(
@@ -156,15 +153,18 @@ def augment_windows(images: Tensor, scope: str = "window") -> Tensor:
     """The paper's training augmentation, drawn once per window and applied to all of its frames
     (``scope="window"``) or drawn for every frame (``scope="frame"``).
 
-    Random resized crop of 90% of the area (aspect 1), additive brightness +-0.2, contrast and
-    saturation x[0.8, 1.2], hue +-0.05, in this order. images: [B, W, 3, H, W] in [0, 1].
+    Random resized crop of 90% of the area (aspect 1; evaluation takes the centre crop of that area),
+    additive brightness +-0.2, contrast and saturation x[0.8, 1.2], hue +-0.05, in this order.
+    images: [B, W, 3, H, W] in [0, 1].
     """
     if scope == "frame":  # every frame a window of its own
         return augment_windows(images.flatten(0, 1)[:, None]).view_as(images)
     size = list(images.shape[-2:])
     out = []
     for window in images:  # [W, 3, H, W]
-        top, left, height, width = RandomResizedCrop.get_params(window, scale=(0.9, 0.9), ratio=(1.0, 1.0))
+        top, left, height, width = RandomResizedCrop.get_params(
+            window, scale=(AUGMENT_CROP_AREA, AUGMENT_CROP_AREA), ratio=(1.0, 1.0)
+        )
         x = TF.resized_crop(window, top, left, height, width, size, antialias=True)
         x = (x + torch.empty(()).uniform_(-0.2, 0.2).item()).clamp(0, 1)
         x = TF.adjust_contrast(x, torch.empty(()).uniform_(0.8, 1.2).item())
@@ -228,6 +228,7 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                     "dataset frames between two model calls."
                 )
         self.config = config
+        fp32_fsdp_reductions_and_buffers()  # before lerobot-train's accelerator.prepare wraps the policy
         # Ranks that get their weights from rank 0 (FSDP, RAM-efficient loading) build placeholders and
         # read no weights themselves.
         placeholders = loads_weights_elsewhere()
@@ -483,7 +484,8 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         calls = self._calls if rows is None else self._calls.index_select(0, rows)
         with self._inference_autocast(images.device):
             p, c = self._encode(batch)
-            p, c, memory = self.model.memory(memory, p, c, calls.float())  # the bank stays fp32
+            p, c, memory = self.model.memory(memory, p[:, None], c[:, None], calls.float()[:, None])
+            p, c = p[:, 0], c[:, 0]  # [B, N_p, d_p], [B, 1, d_c]; the bank stays fp32
             chunk = self.model.action_expert.sample(
                 p,
                 c,
@@ -648,7 +650,7 @@ class MemoryVLAPolicy(PreTrainedPolicy):
             with torch.no_grad():
                 p_h, c_h = self._encode_frames(images[:, :H], valid[:, :H], batch)
                 state = self.model.memory.empty_state(B, device=p_h.device)
-                *_, state = self.model.memory.scan(state, p_h, c_h, t[:, :H], valid[:, :H], frames=[])
+                *_, state = self.model.memory(state, p_h, c_h, t[:, :H], valid[:, :H], frames=[])
         p, c = self._encode_frames(images[:, H:], valid[:, H:], batch)  # [B, W, ...]
 
         if ACTION not in batch:

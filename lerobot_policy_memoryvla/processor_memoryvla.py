@@ -1,7 +1,8 @@
 """Pre- and post-processors of the MemoryVLA policy.
 
 Preprocessor: rename -> batch -> Prismatic prompt + tokenizer -> device -> resize the camera image ->
-normalise (actions: 1st/99th percentiles to [-1, 1]) -> clip actions to [-1, 1].
+(at inference, for a model trained with random crops: centre crop) -> normalise (actions: 1st/99th
+percentiles to [-1, 1]) -> (neutral padding) -> clip actions to [-1, 1].
 Postprocessor: clip -> unnormalise -> snap the gripper to its open/closed value -> cpu.
 
 Every step is registered, so ``lerobot-eval --policy.path=<checkpoint>`` rebuilds the pipelines from
@@ -14,6 +15,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,7 +47,7 @@ from torch import Tensor
 from torchvision.transforms import InterpolationMode
 from transformers import AutoTokenizer, PreTrainedTokenizerFast
 
-from .configuration_memoryvla import MemoryVLAConfig
+from .configuration_memoryvla import AUGMENT_CROP_AREA, MemoryVLAConfig
 from .hub import checkpoint_file
 from .validation import check_camera_image, load_pretrained
 
@@ -144,6 +146,13 @@ class MemoryVLAPromptTokenizerStep(TokenizerProcessorStep):
             attention_mask[row, : len(ids)] = 1
         return {"input_ids": input_ids, "attention_mask": attention_mask}
 
+    @property
+    def vocab_size(self) -> int:
+        """Number of ids the tokenizer can produce (its vocabulary with the added tokens)."""
+        if self._backend is None:
+            raise RuntimeError("MemoryVLAPromptTokenizerStep has no tokenizer.")
+        return self._backend.get_vocab_size(with_added_tokens=True)
+
     def get_config(self) -> dict[str, Any]:
         return {"max_length": self.max_length, "task_key": self.task_key}
 
@@ -202,6 +211,57 @@ class MemoryVLAResizeImageStep(ObservationProcessorStep):
             observation[self.image_key] = PolicyFeature(
                 type=FeatureType.VISUAL, shape=(3, self.size, self.size)
             )
+        return features
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="memoryvla_center_crop")
+class MemoryVLACenterCropStep(ObservationProcessorStep):
+    """At inference, crops the centre ``area`` (a fraction of the image's area, square) of the model's camera
+    image and resizes it back to its size: what the authors' evaluation does for a model trained with random
+    crops of that area (``augment_images``), so that objects appear at the scale training showed them.
+
+    Inference only: a transition that carries an action (a training batch) passes unchanged, because the
+    policy draws its random crops itself.
+    """
+
+    image_key: str = "observation.image"
+    area: float = AUGMENT_CROP_AREA
+
+    def __post_init__(self):
+        if not 0.0 < self.area <= 1.0:
+            raise ValueError(f"`area` must be in (0, 1], got {self.area}.")
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        if transition.get(TransitionKey.ACTION) is not None:
+            return transition
+        return super().__call__(transition)
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if self.image_key not in observation:
+            raise KeyError(f"Camera {self.image_key!r} not in the observation (keys: {sorted(observation)}).")
+        image = observation[self.image_key]  # [..., 3, H, W] in [0, 1]
+        height, width = image.shape[-2:]
+        scale = math.sqrt(self.area)
+        crop_h, crop_w = int(height * scale), int(width * scale)  # the authors' rounding (down)
+        image = TF.resized_crop(
+            image,
+            (height - crop_h) // 2,
+            (width - crop_w) // 2,
+            crop_h,
+            crop_w,
+            [height, width],
+            interpolation=InterpolationMode.BICUBIC,
+            antialias=True,
+        )
+        return {**observation, self.image_key: image.clamp(0.0, 1.0)}
+
+    def get_config(self) -> dict[str, Any]:
+        return {"image_key": self.image_key, "area": self.area}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
         return features
 
 
@@ -273,7 +333,9 @@ class MemoryVLABinarizeGripperStep(_PolicyActionStep):
 class MemoryVLANeutralPaddingStep(ProcessorStep):
     """Fills the chunk steps past the episode end (``action_is_pad``) with the neutral action: zero motion,
     the gripper (``gripper_index``) at the value LeRobot's padding repeats, i.e. its last real one. Runs
-    before the normaliser; training only (the preprocessor sees no action at inference)."""
+    after the normaliser, so that zero motion is the middle of the normalised range, the authors' zero
+    (a raw 0 would normalise to anything the dataset's percentiles make of it); training only (the
+    preprocessor sees no action at inference)."""
 
     gripper_index: int | None = None
 
@@ -305,7 +367,7 @@ class MemoryVLANeutralPaddingStep(ProcessorStep):
 
 def _gripper_range(stats: dict | None, index: int) -> tuple[float, float]:
     if not stats or ACTION not in stats or "min" not in stats[ACTION]:
-        return 0.0, 1.0  # the paper's convention: 0 open, 1 closed
+        return 0.0, 1.0  # the RLDS convention of the authors' data: 0 closed, 1 open
     return float(np.asarray(stats[ACTION]["min"])[index]), float(np.asarray(stats[ACTION]["max"])[index])
 
 
@@ -358,6 +420,8 @@ def required_processor_steps(config: MemoryVLAConfig) -> dict[str, list[str]]:
     """Registry names of the steps each saved pipeline of this config must hold (what the factory builds
     and the policy cannot run correctly without), keyed by pipeline name."""
     pre = [MemoryVLAPromptTokenizerStep, MemoryVLAResizeImageStep, NormalizerProcessorStep]
+    if config.augment_images:
+        pre.append(MemoryVLACenterCropStep)
     if config.action_padding == "neutral":
         pre.append(MemoryVLANeutralPaddingStep)
     post = [MemoryVLAClipActionStep, UnnormalizerProcessorStep]
@@ -493,8 +557,9 @@ def make_memoryvla_pre_post_processors(
         tokenizer,
         steps.to_device,
         MemoryVLAResizeImageStep(image_key=config.camera_key, size=config.image_size),
-        *([MemoryVLANeutralPaddingStep(gripper)] if config.action_padding == "neutral" else []),
+        *([MemoryVLACenterCropStep(image_key=config.camera_key)] if config.augment_images else []),
         steps.normalize,
+        *([MemoryVLANeutralPaddingStep(gripper)] if config.action_padding == "neutral" else []),
         MemoryVLAClipActionStep(),
     ]
     output_steps: list[ProcessorStep] = [MemoryVLAClipActionStep(), steps.unnormalize]

@@ -31,6 +31,9 @@ def make_config(action_dim: int = 7, image_size: int = 64, **overrides) -> Memor
     """A tiny-preset config with one camera and a `action_dim` action."""
     overrides.setdefault("memory_window", 4)
     overrides.setdefault("memory_length", 4)
+    # The synthetic batches below hold the window's frames only; a test that wants the burn-in (by default
+    # memory_length frames, see test_configuration) asks for it.
+    overrides.setdefault("memory_burn_in", 0)
     overrides.setdefault("n_action_steps", 4)
     overrides.setdefault("chunk_size", 8)
     overrides.setdefault("num_inference_steps", 3)

@@ -1,4 +1,4 @@
-"""Synthetic checkpoints with exactly the authors' key names (../shared/data/official_checkpoint_keys.json,
+"""Synthetic checkpoints with exactly the authors' key names (tests/artifacts/official_checkpoint_keys.json,
 fewer blocks) at the tiny preset's sizes, in the authors' run-folder layout."""
 
 import json
@@ -14,7 +14,9 @@ from lerobot_policy_memoryvla.convert import PUBLISHED_KINDS
 from lerobot_policy_memoryvla.convert import main as convert_main
 
 ROOT = Path(__file__).parents[1]
-OFFICIAL = json.loads((ROOT.parent / "shared" / "data" / "official_checkpoint_keys.json").read_text())
+# The published key -> shape lists of the authors' checkpoints (facts about those files, kept with the tests).
+OFFICIAL_KEYS = ROOT / "tests" / "artifacts" / "official_checkpoint_keys.json"
+OFFICIAL = json.loads(OFFICIAL_KEYS.read_text())
 KINDS = PUBLISHED_KINDS
 TINY = PRESETS["tiny"]
 DC, DP, SQ, H, CHUNK = 64, 32, 8, 64, 8  # tiny LLM width, perceptual dim, SE squeeze, DiT width, chunk

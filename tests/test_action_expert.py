@@ -48,6 +48,14 @@ def test_shapes_and_zero_initialised_output():
         assert torch.count_nonzero(block.per_attn.out_proj.weight) == 0
 
 
+def test_every_layer_norm_of_the_dit_has_the_authors_eps():
+    """norm1, norm2, the final norm and the perception attention's affine norm3: all eps 1e-6."""
+    norms = [m for m in make_expert().net.modules() if isinstance(m, torch.nn.LayerNorm)]
+    assert len(norms) == 2 * 3 + 1
+    assert [m.eps for m in norms] == [1e-6] * len(norms)
+    assert [m.elementwise_affine for m in norms[:3]] == [False, True, False]  # norm1, norm3, norm2
+
+
 def test_perception_attention_reads_the_perceptual_tokens():
     for perception in (True, False):
         expert = make_expert(perception_attention=perception)

@@ -1,6 +1,7 @@
 """MemoryVLAConfig: presets, validation, history-window delta indices, paper-size parameter counts."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -8,7 +9,7 @@ from pathlib import Path
 import pytest
 from lerobot.configs.policies import PreTrainedConfig
 
-from helpers import make_config
+from helpers import BIN, make_config, write_dataset
 from lerobot_policy_memoryvla import MemoryVLAConfig
 from lerobot_policy_memoryvla.configuration_memoryvla import PRESETS, chunk_index_table
 from lerobot_policy_memoryvla.summary import summarize
@@ -107,7 +108,7 @@ def test_llm_architecture_is_read_from_a_local_model(tmp_path):
     assert config.tokenizer_name_or_path == str(tmp_path)
 
 
-# Reference sizes of the authors' checkpoint (shared/notes/checkpoint-format.md).
+# Reference sizes of the authors' checkpoint (its published per-module parameter counts).
 PAPER_COUNTS = {
     "se_compression": 1.28e6,
     "cognitive_memory": 423.7e6,
@@ -138,32 +139,77 @@ def test_no_memory_summary_has_no_memory_parameters():
     assert counts["cognitive_memory"] == counts["perceptual_memory"] == 0
 
 
-# The datasets the shipped configs name, as published (cameras, sizes, fps) and the control rate of the env
-# they are evaluated in. IPEC's LIBERO conversions keep OpenVLA's no-noops RLDS data: 20 fps, the
+# The datasets the shipped configs name, as published: camera, action size, and how many dataset frames one
+# control step of the env they are evaluated in is (one memory entry is one model call, counted in dataset
+# frames). IPEC's LIBERO conversions keep OpenVLA's no-noops RLDS data: one frame per 20 Hz control step, the
 # agentview camera as observation.images.image, state 8, action 7 with the RLDS gripper (0 closed, 1 open).
+# lerobot/libero too holds one frame per 20 Hz step (its 273,465 frames are the four no-noops sets'), though
+# its metadata says fps 10: the fps field is a label, not what the stride counts.
 DATASETS = {
     "IPEC-COMMUNITY/libero_spatial_no_noops_1.0.0_lerobot": {
         "camera": "observation.images.image",
         "action": 7,
-        "fps": 20,
+        "frames_per_env_step": 1,
     },
     "IPEC-COMMUNITY/libero_object_no_noops_1.0.0_lerobot": {
         "camera": "observation.images.image",
         "action": 7,
-        "fps": 20,
+        "frames_per_env_step": 1,
     },
     "IPEC-COMMUNITY/libero_goal_no_noops_1.0.0_lerobot": {
         "camera": "observation.images.image",
         "action": 7,
-        "fps": 20,
+        "frames_per_env_step": 1,
     },
-    "local/libero_10_90_no_noops": {"camera": "observation.images.image", "action": 7, "fps": 20},
-    "IPEC-COMMUNITY/bridge_orig_lerobot": {"camera": "observation.images.image_0", "action": 7, "fps": 5},
-    "local/memory_suite_shellgame": {"camera": "observation.image", "action": 7, "fps": 10},
+    "local/libero_10_90_no_noops": {
+        "camera": "observation.images.image",
+        "action": 7,
+        "frames_per_env_step": 1,
+    },
+    "lerobot/libero": {
+        "camera": "observation.images.image",
+        "action": 7,
+        "frames_per_env_step": 1,
+        "fps": 10,
+    },
+    "IPEC-COMMUNITY/bridge_orig_lerobot": {
+        "camera": "observation.images.image_0",
+        "action": 7,
+        "frames_per_env_step": 1,
+    },
+    "local/memory_suite_shellgame": {"camera": "observation.image", "action": 7, "frames_per_env_step": 1},
 }
 ENV_CONTROL_HZ = {"libero": 20, "bridge": 5, "memory_suite": 10}  # LeRobot's LIBERO env, WidowX, the suite
+ROOT = Path(__file__).parents[1]
 PAPER_RECIPES = {"libero_spatial": 20_000, "libero_object": 20_000, "libero_goal": 20_000, "libero_10_90": 40_000,
                  "bridge": 50_000}  # fmt: skip
+
+
+@pytest.mark.slow
+def test_a_libero_recipe_on_a_v2_1_dataset_stops_with_the_conversion_command(tmp_path):
+    """IPEC's LIBERO sets are in an older LeRobot format: lerobot-train with our recipe stops before anything
+    runs, naming the conversion README gives (LeRobot's own message, which README relies on)."""
+    write_dataset(tmp_path / "data", "libero", episodes=1, length=4)
+    info_file = tmp_path / "data" / "meta" / "info.json"
+    info = json.loads(info_file.read_text())
+    info_file.write_text(json.dumps({**info, "codebase_version": "v2.1"}))
+    args = [str(BIN / "lerobot-train"), f"--config_path={ROOT / 'configs' / 'libero_spatial.json'}"]
+    args += [f"--dataset.root={tmp_path / 'data'}", "--policy.device=cpu", f"--output_dir={tmp_path / 'out'}"]
+    result = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert result.returncode != 0
+    command = "convert_dataset_v21_to_v30 --repo-id=IPEC-COMMUNITY/libero_spatial_no_noops_1.0.0_lerobot"
+    assert command in result.stderr
+    assert command.split(" --")[0] in (ROOT / "README.md").read_text()
+
+
+def test_the_readme_strides_lerobot_libero_by_its_frames_not_its_fps_label():
+    """README's advice for training on lerobot/libero: 8 actions per call are 8 dataset frames."""
+    readme = (ROOT / "README.md").read_text()
+    lines = readme.splitlines()
+    advice = next(line for line in lines if "--dataset.repo_id=lerobot/libero" in line and "stride" in line)
+    stride = int(re.search(r"--policy\.memory_stride=(\d+)", advice).group(1))
+    assert stride == 8 * DATASETS["lerobot/libero"]["frames_per_env_step"]
+    assert stride != 8 * DATASETS["lerobot/libero"]["fps"] / ENV_CONTROL_HZ["libero"]  # not the label's 4
 
 
 @pytest.mark.parametrize(
@@ -181,7 +227,7 @@ def test_shipped_train_configs_parse_and_fit_their_dataset(path):
     # One memory entry = one model call at inference, counted in dataset frames.
     env = next(name for name in ENV_CONTROL_HZ if path.stem.startswith(name))
     env_steps_per_call = 1 if policy.action_ensemble else policy.n_action_steps
-    assert policy.memory_stride == env_steps_per_call * dataset["fps"] / ENV_CONTROL_HZ[env]
+    assert policy.memory_stride == env_steps_per_call * dataset["frames_per_env_step"]
     if path.stem in PAPER_RECIPES:  # the paper's hyperparameters
         assert config.steps == PAPER_RECIPES[path.stem] and policy.preset == "paper"
         assert config.batch_size * policy.memory_window * 8 == 256  # global batch on 8 GPUs, in frames
@@ -193,5 +239,9 @@ def test_shipped_train_configs_parse_and_fit_their_dataset(path):
         assert policy.pretrained_action_expert == (expected if env == "bridge" else None)
     if env == "libero":  # the no-noops data keeps the RLDS gripper; LeRobot's env opens at -1
         assert policy.gripper_env_values == (1.0, -1.0) and not policy.action_ensemble
+        # The authors' group loader draws whole trajectories (every episode weighs the same); the paper
+        # validates every 1k steps and reports the best.
+        assert policy.loss_weighting == "episodes" and config.save_freq == 1000
     if env == "bridge":
         assert policy.action_ensemble and (policy.ensemble_horizon, policy.ensemble_alpha) == (7, 0.1)
+        assert policy.loss_weighting == "frames"  # the authors' stream loader: every frame once per epoch

@@ -1,8 +1,8 @@
 """The converter from the authors' MemoryVLA, CogACT and OpenVLA checkpoints.
 
-Synthetic checkpoints carry exactly the authors' key names (from ../shared/data/official_checkpoint_keys.json,
+Synthetic checkpoints carry exactly the authors' key names (from tests/artifacts/official_checkpoint_keys.json,
 with fewer blocks) at the tiny preset's sizes; the references below compute the authors' forward passes
-directly from those raw tensors, following the behaviour in ../shared/notes/checkpoint-format.md.
+directly from those raw tensors, following the authors' checkpoint format (key names, shapes and forward passes).
 """
 
 import json
@@ -16,6 +16,7 @@ import timm
 import torch
 import torch.nn.functional as F
 from lerobot.configs import FeatureType, PolicyFeature
+from safetensors.torch import load_file
 from synthetic import (
     CHUNK,
     DC,
@@ -41,6 +42,7 @@ from lerobot_policy_memoryvla.convert import (
     infer_config,
 )
 from lerobot_policy_memoryvla.memory import MemoryBank
+from lerobot_policy_memoryvla.processor_memoryvla import build_byte_level_tokenizer
 
 
 def base_config(preset: str = "paper", **overrides) -> MemoryVLAConfig:
@@ -150,7 +152,7 @@ def reference_dit(raw, noisy, t, c, perception, heads=4):
         q, k, v = lin(f"{b}.attn.qkv", F.layer_norm(x, (hidden,), eps=1e-6)).chunk(3, dim=-1)
         x = x + lin(f"{b}.attn.proj", attention(q, k, v))
         if per is not None:
-            h = F.layer_norm(x, (hidden,), w[f"{b}.norm3.weight"], w[f"{b}.norm3.bias"])
+            h = F.layer_norm(x, (hidden,), w[f"{b}.norm3.weight"], w[f"{b}.norm3.bias"], eps=1e-6)
             wq, wk, wv = w[f"{b}.per_attn.in_proj_weight"].chunk(3)
             bq, bk, bv = w[f"{b}.per_attn.in_proj_bias"].chunk(3)
             out = attention(F.linear(h, wq, bq), F.linear(per, wk, bk), F.linear(per, wv, bv))
@@ -263,13 +265,21 @@ def test_converted_checkpoint_runs_through_the_lerobot_pipelines(converted_memor
     assert set(action[:, 6].tolist()) <= {1.0, -1.0}
     stats = json.loads((output / "policy_postprocessor.json").read_text())
     assert [s["registry_name"] for s in stats["steps"]][-2] == "memoryvla_binarize_gripper"
+    # Evaluated as the authors evaluate: the centre crop of the trained-with random crops, and their DDIM.
+    assert "memoryvla_center_crop" in [type(step)._registry_name for step in pre.steps]
+    sampler = policy.model.action_expert.sampler
+    sampler.set_timesteps(policy.config.num_inference_steps)
+    assert sampler.timesteps.tolist() == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+    assert (policy.config.timestep_spacing, policy.config.clip_sample) == ("leading", False)
 
 
 def test_cogact_conversion_keeps_its_vlm_and_dit(tmp_path):
     raw = synthetic_checkpoint("CogACT (DiT-L)", seed=1)
     save_run(tmp_path / "run", raw, STATS)
     assert convert_cli("cogact", tmp_path / "run", tmp_path / "out") == 0
-    model = MemoryVLAPolicy.from_pretrained(tmp_path / "out").model
+    policy = MemoryVLAPolicy.from_pretrained(tmp_path / "out")
+    assert (policy.config.timestep_spacing, policy.config.clip_sample) == ("leading", False)  # CogACT's DDIM
+    model = policy.model
     noisy, t, cond = torch.randn(2, CHUNK, 7), torch.tensor([5, 50]), torch.randn(2, DC)
     with torch.no_grad():  # fresh perception attention starts as a no-op: CogACT's DiT exactly
         eps = model.action_expert.net(noisy, t, cond, torch.randn(2, 16, DP))
@@ -313,6 +323,8 @@ def test_openvla_hf_layout_folder(tmp_path):
         {k: hf[k] for k in keys[len(keys) // 2 :]}, tmp_path / "hf" / "model-00002-of-00002.safetensors"
     )
     assert convert_cli("openvla", tmp_path / "hf", tmp_path / "out") == 0
+    config = json.loads((tmp_path / "out" / "config.json").read_text())
+    assert (config["timestep_spacing"], config["clip_sample"]) == ("trailing", True)  # a new DiT: ours
     with pytest.raises(ValueError, match=r"normalizer_processor' has no \['action.q01', 'action.q99'\]"):
         MemoryVLAPolicy.from_pretrained(tmp_path / "out")  # no statistics: not for evaluation as it is
     # Training on a dataset replaces the statistics (lerobot-train passes them): it loads.
@@ -323,6 +335,81 @@ def test_openvla_hf_layout_folder(tmp_path):
     torch.testing.assert_close(
         state["model.cognition.projector.4.weight"], raw["projector.projector.4.weight"]
     )
+
+
+# What the run folder says -----------------------------------------------------------------------------------
+
+
+def run_folder(tmp_path, run_config: dict | None = None, statistics=STATS):
+    save_run(tmp_path / "run", synthetic_checkpoint("MemoryVLA"), statistics)
+    if run_config is not None:
+        (tmp_path / "run" / "config.json").write_text(json.dumps(run_config))
+    return tmp_path / "run"
+
+
+@pytest.mark.parametrize(
+    ("run_config", "expected"),
+    [
+        ({"vla": {"update_fused": True, "consolidate_type": "fifo", "mem_length": 8}}, ("fused", "fifo", 8)),
+        ({"update_fused": False, "consolidate_type": "tome"}, ("raw", "merge", 16)),
+    ],
+)
+def test_the_run_config_sets_what_the_tensors_cannot_tell(tmp_path, run_config, expected):
+    assert convert_cli("memoryvla", run_folder(tmp_path, run_config), tmp_path / "out") == 0
+    config = json.loads((tmp_path / "out" / "config.json").read_text())
+    assert (config["memory_write"], config["memory_consolidation"], config["memory_length"]) == expected
+
+
+@pytest.mark.parametrize(
+    ("run_config", "named"),
+    [
+        ({"fusion_type": "add"}, "fusion_type='add'"),  # the tensors hold a gate
+        ({"vla": {"use_timestep_pe": False}}, "use_timestep_pe=False"),
+        ({"retrieval_layers": 3}, "retrieval_layers=3"),  # the tensors hold 2
+        ({"consolidate_type": "kmeans"}, "consolidate_type='kmeans'"),
+    ],
+)
+def test_a_run_config_that_contradicts_the_tensors_is_an_error(tmp_path, run_config, named):
+    with pytest.raises(ValueError, match=re.escape(named)):
+        convert_cli("memoryvla", run_folder(tmp_path, run_config), tmp_path / "out", "--dry-run")
+
+
+def test_the_tokenizer_is_loaded_and_checked_before_anything_is_written(tmp_path):
+    source = run_folder(tmp_path)
+    with pytest.raises(OSError, match="tokenizer"):
+        convert_cli("memoryvla", source, tmp_path / "out", "--tokenizer", str(tmp_path / "absent"))
+    assert not (tmp_path / "out").exists()
+    # A tokenizer with more tokens than the LLM embeds is not the checkpoint's.
+    big = build_byte_level_tokenizer()
+    big.add_tokens([f"<extra_{i}>" for i in range(10)])
+    big.save_pretrained(tmp_path / "big")
+    with pytest.raises(ValueError, match="269 tokens but the checkpoint's LLM embeds 259"):
+        convert_cli("memoryvla", source, tmp_path / "out", "--tokenizer", str(tmp_path / "big"))
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_source_folders_own_tokenizer_is_used(tmp_path):
+    source = run_folder(tmp_path)
+    own = build_byte_level_tokenizer()
+    own.bos_token, own.eos_token = own.eos_token, own.bos_token  # distinguishable from the default
+    own.save_pretrained(source)
+    assert convert_cli("memoryvla", source, tmp_path / "out") == 0
+    state = load_file(tmp_path / "out" / "policy_preprocessor_step_2_memoryvla_prompt_tokenizer.safetensors")
+    assert state["special_token_ids"][:2].tolist() == [own.bos_token_id, own.eos_token_id]
+    assert json.loads((tmp_path / "out" / "config.json").read_text())["tokenizer_name_or_path"] == str(source)
+
+
+@pytest.mark.parametrize(
+    ("dataset", "sent"),
+    [("libero_spatial_no_noops", [1.0, -1.0]), ("bridge_orig", [-1.0, 1.0]), ("fractal20220817_data", None)],
+)
+def test_the_gripper_is_sent_in_the_convention_of_the_dataset_s_env(tmp_path, dataset, sent):
+    """The authors' data: 0 closed, 1 open. LeRobot's LIBERO env closes at +1; SimplerEnv's WidowX opens
+    at +1 (never inverted); other datasets keep their own values."""
+    source = run_folder(tmp_path, statistics={dataset: STATS["libero_spatial_no_noops"]})
+    assert convert_cli("memoryvla", source, tmp_path / "out") == 0
+    config = json.loads((tmp_path / "out" / "config.json").read_text())
+    assert config["gripper_env_values"] == sent
 
 
 # Strictness ----------------------------------------------------------------------------------------------

@@ -1,6 +1,8 @@
 """Training under Accelerate: several CPU processes (DDP over gloo) through the committed launcher config,
-FSDP units and RAM-efficient construction (checked on the meta device and with the launcher's env vars)."""
+FSDP on two CPU ranks through the committed FSDP config, FSDP units and RAM-efficient construction (checked
+on the meta device and with the launcher's env vars)."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -67,6 +69,43 @@ def test_two_cpu_processes_train_as_one_job_with_identical_weights(tmp_path):
     assert (tmp_path / "eval" / "eval_info.json").exists()
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "options",
+    [
+        ["--policy.memory_burn_in=0"],  # every window read at once
+        ["--policy.memory_burn_in=2"],  # a burn-in, then the scan
+        ["--policy.memory_type=none"],  # no memory streams at all
+    ],
+    ids=["windows read at once", "burn-in", "no memory"],
+)
+def test_fsdp_trains_with_every_memory_path_and_keeps_buffers_and_reductions_in_fp32(tmp_path, options):
+    """Two gloo ranks wrapped by FSDP with the committed config (tests/fsdp_train.py does what Accelerate
+    does on GPUs): every memory path runs through the wrapped modules' forwards, the config's wrap classes
+    exist with every memory type, and bf16 FSDP keeps LLaMA's rotary frequencies and the gradient
+    reduction in fp32."""
+    run(
+        str(BIN / "accelerate"),
+        "launch",
+        f"--config_file={ACCELERATE / 'fsdp_8gpu.yaml'}",
+        "--num_processes=2",
+        "--fsdp_sync_module_states=false",  # Accelerate allows it only on GPUs
+        "--fsdp_cpu_ram_efficient_loading=false",
+        str(ROOT / "tests" / "fsdp_train.py"),
+        str(tmp_path),
+        *options,
+    )
+    ranks = [json.loads((tmp_path / f"rank{i}.json").read_text()) for i in range(2)]
+    for rank in ranks:
+        assert all(torch.isfinite(torch.tensor(rank["losses"])))
+        assert (
+            "param_dtype=torch.bfloat16, reduce_dtype=torch.float32, buffer_dtype=torch.float32"
+            in (rank["mixed_precision"])
+        )
+        assert rank["llm_buffers"]["rotary_emb.inv_freq"] == "torch.float32"
+    assert ranks[0]["losses"] == ranks[1]["losses"]  # same weights and batch on both ranks
+
+
 def test_the_loss_depends_on_the_batch_not_on_how_it_is_split():
     """Each rank averages its own samples and DDP averages the ranks: the same as one process's mean."""
     policy = make_policy(memory_burn_in=2, augment_images=False).eval()
@@ -117,14 +156,14 @@ def meta_policy(preset: str) -> MemoryVLAPolicy:
 def test_fsdp_units_of_the_paper_preset():
     policy = meta_policy("paper")
     classes = fsdp_unit_classes(policy)
-    assert classes == ["Block", "DiTBlock", "LlamaDecoderLayer", "MemoryStream"]
+    assert classes == ["Block", "DiTBlock", "LlamaDecoderLayer", "PerceptualCognitiveMemory"]
     for name in ("fsdp_8gpu.yaml", "fsdp_multi_node.yaml"):
         assert wrap_classes(name) == classes, name
     units = fsdp_units(policy)
     assert units["DiTBlock"]["units"] == 24
     assert units["LlamaDecoderLayer"]["units"] == 32
     assert units["Block"]["units"] == 23 + 26  # DINOv2 ViT-L and SigLIP SO400M, each without its last block
-    assert units["MemoryStream"]["units"] == 2
+    assert units["PerceptualCognitiveMemory"]["units"] == 1  # both streams
     total = sum(p.numel() for p in policy.parameters())
     assert sum(u["parameters"] for u in units.values()) == total
     per_layer = units["LlamaDecoderLayer"]["parameters"] / 32
@@ -136,6 +175,18 @@ def test_fsdp_units_of_the_paper_preset():
 
 def test_fsdp_units_of_the_small_preset_use_the_same_class_names():
     assert fsdp_unit_classes(meta_policy("small")) == wrap_classes("fsdp_8gpu.yaml")
+
+
+def test_the_ddp_config_names_only_presets_whose_training_state_fits_one_80gb_gpu():
+    """DDP keeps fp32 weights, gradients and both AdamW moments (16 bytes per parameter) on every GPU."""
+    header = (ACCELERATE / "ddp_8gpu.yaml").read_text()
+    presets = next(line for line in header.splitlines() if line.startswith("# presets:"))
+    named = [name.strip() for name in presets.split(":", 1)[1].split(",")]
+    assert "paper" not in named and "small" in named
+    for preset in named:
+        parameters = sum(p.numel() for p in meta_policy(preset).parameters())
+        assert 16 * parameters < 80e9, (preset, parameters)
+    assert 16 * sum(p.numel() for p in meta_policy("paper").parameters()) > 80e9
 
 
 def test_ranks_that_get_weights_from_rank_0_read_none(tmp_path, monkeypatch):

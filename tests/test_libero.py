@@ -69,21 +69,25 @@ def test_lerobot_eval_in_libero_sees_one_correctly_oriented_frame_of_the_expecte
     info = json.loads((output / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1 and len(info["per_task"]) == 1
     assert len(policy_frames) == 12  # one select_action per env step up to the episode limit
-    size = MemoryVLAPolicy.from_pretrained(libero_checkpoint).config.image_size
+    config = MemoryVLAPolicy.from_pretrained(libero_checkpoint).config
+    size = config.image_size
     first = policy_frames[0]
     assert first.shape == (1, 3, size, size) and first.dtype == torch.float32
     # LeRobot's env processor turns the render by 180 degrees (the datasets' orientation); MemoryVLA's
-    # processors must not turn it again: what the policy saw is the render, flipped once, resized.
+    # processors must not turn it again: what the policy saw is the render, flipped once, resized, and (the
+    # checkpoint was trained with random crops of 90% of the area) its centre 90% resized back.
     raw = torch.from_numpy(raw_frames[0]).permute(2, 0, 1)[None].float() / 255  # [1, 3, 256, 256]
+    assert config.augment_images
 
-    def resized(image):
-        return TF.resize(image, [size, size], interpolation=InterpolationMode.BICUBIC, antialias=True).clamp(
-            0, 1
-        )
+    def seen(image):
+        bicubic = {"interpolation": InterpolationMode.BICUBIC, "antialias": True}
+        image = TF.resize(image, [size, size], **bicubic).clamp(0, 1)
+        side = int(size * 0.9**0.5)
+        start = (size - side) // 2
+        return TF.resized_crop(image, start, start, side, side, [size, size], **bicubic).clamp(0, 1)
 
-    flipped_once = resized(torch.flip(raw, dims=[2, 3]))
-    torch.testing.assert_close(first, flipped_once, atol=1e-5, rtol=0)
-    assert (first - resized(raw)).abs().mean() > 0.02  # the check can tell the orientations apart
+    torch.testing.assert_close(first, seen(torch.flip(raw, dims=[2, 3])), atol=1e-5, rtol=0)
+    assert (first - seen(raw)).abs().mean() > 0.02  # the check can tell the orientations apart
 
 
 def test_libero_set_up_is_idempotent():

@@ -207,10 +207,8 @@ def test_a_later_frames_loss_reaches_an_earlier_frames_tokens_only_with_entry_gr
     p = torch.randn(1, 3, N, D, requires_grad=True)
     c = torch.randn(1, 3, 1, 2 * D, requires_grad=True)
     t, valid = torch.arange(3.0)[None], torch.ones(1, 3, dtype=torch.bool)
-    if parallel:
-        read_p, read_c = memory.read_windows(p, c, t, valid, [2])
-    else:
-        read_p, read_c, _ = memory.scan(memory.empty_state(1), p, c, t, valid, [2])
+    # No starting state: read at once when nothing consolidates (capacity 4), else scanned
+    read_p, read_c, _ = memory(None, p, c, t, valid, [2])
     (read_p.sum() + read_c.sum()).backward()  # the last frame's output only
     for tokens in (p, c):
         earlier = tokens.grad[:, :2].abs().sum()
@@ -225,10 +223,10 @@ def test_memory_types(memory_type):
     state = memory.empty_state(2)
     p, c = torch.randn(2, N, D), torch.randn(2, 1, 16)
     for t in range(3):
-        p_out, c_out, state = memory(
+        p_out, c_out, state = memory.step(
             state, torch.randn(2, N, D), torch.randn(2, 1, 16), torch.full((2,), float(t))
         )
-    p_out, c_out, _ = memory(state, p, c, torch.full((2,), 3.0))
+    p_out, c_out, _ = memory.step(state, p, c, torch.full((2,), 3.0))
     assert torch.equal(p_out, p) == (memory_type in ("cognitive", "none"))
     assert torch.equal(c_out, c) == (memory_type in ("perceptual", "none"))
     assert (memory.per_mem_bank is None) == (memory_type in ("cognitive", "none"))
@@ -239,7 +237,9 @@ def test_state_reset_detach_device_and_round_trip():
     memory = PerceptualCognitiveMemory(D, N, 16, capacity=4).eval()
     state = memory.empty_state(3)
     for t in range(2):
-        _, _, state = memory(state, torch.randn(3, N, D), torch.randn(3, 1, 16), torch.full((3,), float(t)))
+        _, _, state = memory.step(
+            state, torch.randn(3, N, D), torch.randn(3, 1, 16), torch.full((3,), float(t))
+        )
     assert state.batch_size == 3
     reset = state.reset_rows(torch.tensor([False, True, False]))
     assert reset.perceptual.lengths.tolist() == [2, 0, 2] and reset.cognitive.lengths.tolist() == [2, 0, 2]
@@ -275,12 +275,13 @@ def test_windows_read_at_once_exactly_as_the_scan_would(window, capacity, write,
     valid[2, :1] = False
     state, scan_p, scan_c = memory.empty_state(B), [], []
     for k in range(window):
-        p_k, c_k, state = memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
+        p_k, c_k, state = memory.step(state, p[:, k], c[:, k], t[:, k], valid[:, k])
         scan_p.append(p_k)
         scan_c.append(c_k)
     for frames in (list(range(window)), [window - 1], [1, window - 1]):  # all frames, the last, a subset
-        at_once = memory.read_windows(p, c, t, valid, frames)
-        assert (at_once is not None) == parallel  # consolidation or fused writes need the scan
-        if parallel:
-            torch.testing.assert_close(at_once[0], torch.stack(scan_p, 1)[:, frames], atol=1e-5, rtol=1e-5)
-            torch.testing.assert_close(at_once[1], torch.stack(scan_c, 1)[:, frames], atol=1e-5, rtol=1e-5)
+        # consolidation or fused writes need the scan
+        assert (memory._read_at_once(p, c, t, valid, frames) is not None) == parallel
+        read_p, read_c, final = memory(None, p, c, t, valid, frames)  # empty banks: at once when possible
+        assert final is None
+        torch.testing.assert_close(read_p, torch.stack(scan_p, 1)[:, frames], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(read_c, torch.stack(scan_c, 1)[:, frames], atol=1e-5, rtol=1e-5)

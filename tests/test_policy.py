@@ -92,7 +92,9 @@ def test_reset_acts_like_a_fresh_policy(tmp_path):
 
 
 def test_rows_of_a_batch_are_independent():
-    policy = make_policy(n_action_steps=2).eval()
+    # No evaluation crop: the comparison is of the network's arithmetic on the frames as made here, which
+    # DDIM's first step amplifies; the crop itself is computed per row (tests/test_processor.py).
+    policy = make_policy(n_action_steps=2, augment_images=False).eval()
     frames = episode(policy, 5, batch_size=2)
     together = rollout(policy, frames)
     for row in range(2):
@@ -240,7 +242,7 @@ def test_window_loss_equals_sequential_single_frame_steps():
     state = model.memory.empty_state(B)
     R = policy.config.repeated_diffusion_steps
     for k in range(W):
-        p_k, c_k, state = model.memory(state, p[:, k], c[:, k], t[:, k], valid[:, k])
+        p_k, c_k, state = model.memory.step(state, p[:, k], c[:, k], t[:, k], valid[:, k])
         per_frame = {name: d.view(R, B, W, *d.shape[2:])[:, :, k] for name, d in draws.items()}
         step_loss = model.action_expert.loss(p_k, c_k, chunks[:, k], pad[:, k], **per_frame)
         expected = torch.where(valid[:, k], step_loss, 0.0)  # padded slots are not supervised

@@ -3,16 +3,18 @@
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from lerobot.processor import PolicyProcessorPipeline, ProcessorStepRegistry
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from tokenizers import Tokenizer, models, pre_tokenizers
 from transformers import PreTrainedTokenizerFast
 
-from helpers import IMAGE_KEY, action_stats, make_config, processors, write_dataset
+from helpers import IMAGE_KEY, action_stats, make_config, processors, training_batch, write_dataset
 from lerobot_policy_memoryvla.processor_memoryvla import (
     PROMPT_TEMPLATE,
     MemoryVLABinarizeGripperStep,
+    MemoryVLACenterCropStep,
     MemoryVLAPromptTokenizerStep,
     MemoryVLAResizeImageStep,
     build_byte_level_tokenizer,
@@ -106,6 +108,43 @@ def test_preprocessor_output_for_inference():
     batch = pre({IMAGE_KEY: torch.rand(3, 96, 96), "task": "pick the cup"})  # unbatched, as from a robot
     assert batch[IMAGE_KEY].shape == (1, 3, 64, 64)
     assert batch[OBS_LANGUAGE_TOKENS].shape == (1, config.tokenizer_max_length)
+
+
+@pytest.mark.parametrize("augment", [True, False])
+def test_a_model_trained_with_random_crops_sees_the_centre_crop_at_inference(augment, tmp_path):
+    """The authors' evaluation: resize, then the centre 90% of the area resized back (the random crops'
+    scale); a training batch (it has actions) is left to the policy's own random crops."""
+    config = make_config(augment_images=augment, image_size=64)
+    pre, post = processors(config)
+    names = [type(step)._registry_name for step in pre.steps]
+    assert ("memoryvla_center_crop" in names) == augment
+    assert ("memoryvla_center_crop" in required_processor_steps(config)["policy_preprocessor"]) == augment
+    image = torch.rand(1, 3, 64, 64)
+    seen = pre({IMAGE_KEY: image.clone(), "task": "pick"})[IMAGE_KEY]
+    side = int(64 * 0.9**0.5)  # 60 px: 90% of the area, rounded down as the authors' evaluation does
+    start = (64 - side) // 2
+    cropped = F.interpolate(
+        image[..., start : start + side, start : start + side], size=64, mode="bicubic", antialias=True
+    )
+    if augment:
+        torch.testing.assert_close(seen, cropped.clamp(0, 1))
+    else:
+        torch.testing.assert_close(seen, image)
+    raw = training_batch(config, batch_size=1)
+    torch.testing.assert_close(pre(raw)[IMAGE_KEY], raw[IMAGE_KEY])  # training: not cropped here
+    # The step travels with the checkpoint.
+    pre.save_pretrained(tmp_path)
+    reloaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
+    torch.testing.assert_close(reloaded({IMAGE_KEY: image.clone(), "task": "pick"})[IMAGE_KEY], seen)
+    step = MemoryVLACenterCropStep(image_key=IMAGE_KEY)
+    rows = torch.rand(2, 3, 64, 64)
+    together = step.observation({IMAGE_KEY: rows})[IMAGE_KEY]
+    for row in range(2):  # each row as if it were alone
+        assert torch.equal(
+            together[row : row + 1], step.observation({IMAGE_KEY: rows[row : row + 1]})[IMAGE_KEY]
+        )
+    with pytest.raises(ValueError, match="area"):
+        MemoryVLACenterCropStep(area=1.5)
 
 
 def stats_with(q01, q99, low, high):

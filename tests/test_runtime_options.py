@@ -7,12 +7,17 @@ import torch
 from helpers import episode, make_policy, noise_for, prepared, rollout, training_batch
 from lerobot_policy_memoryvla import MemoryVLAConfig, MemoryVLAPolicy
 
+# The numeric comparisons below use models trained without random crops, whose frames reach the network as
+# the tests make them (no evaluation crop): they compare the network's arithmetic, which DDIM's first step
+# amplifies (up to 1/sqrt(alpha_bar) ~ 2000 at t = 99 for the components it does not clip).
+NO_CROP = {"augment_images": False}
+
 
 @pytest.mark.slow
 def test_compiled_memory_and_action_expert_give_the_same_actions():
-    reference = make_policy(n_action_steps=2).eval()
+    reference = make_policy(n_action_steps=2, **NO_CROP).eval()
     frames = episode(reference, 4)
-    compiled = make_policy(n_action_steps=2, compile_model=True).eval()  # same seed, same weights
+    compiled = make_policy(n_action_steps=2, compile_model=True, **NO_CROP).eval()  # same seed, same weights
     assert compiled.state_dict().keys() == reference.state_dict().keys()  # checkpoints do not change
     torch.testing.assert_close(rollout(compiled, frames), rollout(reference, frames), atol=1e-5, rtol=1e-5)
 
@@ -38,7 +43,7 @@ def test_ddim_steps_and_cfg_scale_are_set_at_evaluation(tmp_path):
 
 
 def test_autocast_keeps_the_bank_and_the_sampler_in_fp32():
-    policy = make_policy(n_action_steps=1).eval()
+    policy = make_policy(n_action_steps=1, **NO_CROP).eval()
     frames = episode(policy, 3)
     reference = rollout(policy, frames)
     policy.reset()

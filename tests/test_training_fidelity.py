@@ -7,7 +7,16 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import IMAGE_KEY, make_config, make_policy, prepared, processors, training_batch, window_noise
+from helpers import (
+    IMAGE_KEY,
+    action_stats,
+    make_config,
+    make_policy,
+    prepared,
+    processors,
+    training_batch,
+    window_noise,
+)
 from lerobot_policy_memoryvla.modeling_memoryvla import augment_windows, frame_loss_weights
 
 
@@ -143,12 +152,25 @@ def test_burn_in_bank_consolidates_like_inference_and_feeds_the_window():
         if k == H:  # the bank the window starts from: full, and older than the last L frames (merged)
             assert bool(state.perceptual.valid.all())
             assert bool((state.perceptual.timesteps[:, 0] == t[:, 0]).all())  # the first entry survived
-        p_k, c_k, state = memory(state, p[:, k], c[:, k], t[:, k])
+        p_k, c_k, state = memory.step(state, p[:, k], c[:, k], t[:, k])
         if k >= H:
             draw = {n: d.view(R, B, W, *d.shape[2:])[:, :, k - H] for n, d in draws.items()}
             losses.append(expert.loss(p_k, c_k, chunks[:, k - H], pad[:, k - H], **draw))
     weights = policy._loss_weights(frame, policy._episode_rows(batch), torch.ones(B, W, dtype=torch.bool))
     torch.testing.assert_close(loss, (torch.stack(losses, 1) * weights).sum(1).mean(), rtol=1e-5, atol=1e-6)
+
+
+def test_by_default_the_window_starts_from_a_bank_as_full_as_at_inference():
+    """Without a burn-in setting: memory_length older frames with memory (a mid-episode inference call reads
+    L entries), none without memory (it has no bank)."""
+    from lerobot_policy_memoryvla import MemoryVLAConfig
+
+    config = MemoryVLAConfig(preset="tiny", memory_length=6, memory_window=4, n_action_steps=2)
+    assert config.memory_burn_in == 6 and config.memory_burn_in_stride == 2
+    assert config.observation_delta_indices == [-18, -16, -14, -12, -10, -8, -6, -4, -2, 0]
+    assert config.memory_burn_in + config.memory_window > config.memory_length  # the bank consolidates
+    assert MemoryVLAConfig(preset="tiny", memory_type="none").memory_burn_in == 0
+    assert MemoryVLAConfig(preset="tiny", memory_burn_in=0).memory_burn_in == 0  # asked for: no burn-in
 
 
 def test_burn_in_offsets_and_delta_indices():
@@ -205,6 +227,23 @@ def test_neutral_padding_fills_past_the_end_and_is_supervised():
         flagged_loss = policy.forward(dict(out), **draws)[0]
         unflagged_loss = policy.forward(dict(unflagged), **draws)[0]
         assert bool(torch.isclose(flagged_loss, unflagged_loss)) == ignores_flags, mode
+
+
+def test_neutral_padding_is_zero_motion_after_normalisation():
+    """The authors' neutral action is 0 in normalised space: with percentiles that are not symmetric about 0
+    a raw zero would normalise elsewhere (here to -1)."""
+    config = make_config(gripper_index=6, action_padding="neutral")
+    stats = action_stats(7)
+    stats["action"]["q01"] = np.array([0.0] * 6 + [-1.0])
+    stats["action"]["q99"] = np.array([2.0] * 6 + [1.0])
+    pre, _ = processors(config, stats)
+    raw = training_batch(config, batch_size=1)
+    raw["action"] = raw["action"] + 1  # inside [q01, q99] = [0, 2]
+    raw["action_is_pad"][0, -2:] = True
+    actions = pre(raw)["action"]
+    assert torch.equal(actions[0, -2:, :6], torch.zeros(2, 6))  # the middle of [0, 2], not raw 0
+    torch.testing.assert_close(actions[0, -2:, 6], raw["action"][0, -2:, 6].clamp(-1, 1))  # held
+    torch.testing.assert_close(actions[0, :-2, :6], raw["action"][0, :-2, :6] - 1)  # 2 (x - 0) / 2 - 1
 
 
 def test_per_frame_augmentation_draws_for_every_frame():

@@ -1,5 +1,7 @@
-# One node, 8 GPUs, data parallel (DDP): every GPU holds the whole model (the small preset, or the paper
-# preset on 80 GB GPUs with gradient checkpointing and a small per-GPU batch).
+# One node, 8 GPUs, data parallel (DDP): every GPU holds the whole model with its fp32 gradients and AdamW
+# state, 16 bytes per parameter before activations. That fits the small preset (0.61 B parameters: 9.8 GB)
+# but not the paper preset (8.2 B: 131 GB on every GPU): train that one with fsdp_8gpu.yaml.
+# presets: small, cpu, tiny
 #   accelerate launch --config_file configs/accelerate/ddp_8gpu.yaml $(which lerobot-train) \
 #     --config_path=configs/libero_spatial.json --policy.preset=small --batch_size=2
 # --batch_size is per GPU: 8 x 2 windows of 16 frames = the paper's 256 frames per step.

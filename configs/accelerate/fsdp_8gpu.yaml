@@ -17,9 +17,10 @@ fsdp_config:
   fsdp_sharding_strategy: FULL_SHARD
   fsdp_auto_wrap_policy: TRANSFORMER_BASED_WRAP
   # The repeated blocks (lerobot_policy_memoryvla.distributed.fsdp_unit_classes): the ViT blocks of DINOv2 and
-  # SigLIP (timm's Block), DiT blocks, LLaMA decoder layers and the two memory streams. Everything else
+  # SigLIP (timm's Block), DiT blocks, LLaMA decoder layers and the PCMB (present, without parameters, also
+  # with --policy.memory_type=none). Everything else
   # (token embedding, projector, SE bottleneck, DiT embedders) is in the root unit.
-  fsdp_transformer_layer_cls_to_wrap: Block,DiTBlock,LlamaDecoderLayer,MemoryStream
+  fsdp_transformer_layer_cls_to_wrap: Block,DiTBlock,LlamaDecoderLayer,PerceptualCognitiveMemory
   # Required with frozen parts (--policy.freeze_llm / freeze_vision_backbones): a flat parameter may then
   # mix trainable and frozen tensors, and the optimizer sees the original parameters.
   fsdp_use_orig_params: true

@@ -19,7 +19,7 @@ fsdp_config:
   fsdp_version: 1
   fsdp_sharding_strategy: FULL_SHARD
   fsdp_auto_wrap_policy: TRANSFORMER_BASED_WRAP
-  fsdp_transformer_layer_cls_to_wrap: Block,DiTBlock,LlamaDecoderLayer,MemoryStream
+  fsdp_transformer_layer_cls_to_wrap: Block,DiTBlock,LlamaDecoderLayer,PerceptualCognitiveMemory
   fsdp_use_orig_params: true
   fsdp_cpu_ram_efficient_loading: true
   fsdp_sync_module_states: true
