@@ -6,7 +6,9 @@
 3. ``lerobot-eval`` both checkpoints in the gymnasium env (``--env.type=memory_suite``) on three evaluation
    seeds, and the no-memory one also with the action ensemble and with whole chunks executed (chunks are
    memory too: with them it must still be at chance);
-4. print a table (success with 95% Wilson intervals, chance) and save a bar plot.
+4. print a table (success with 95% Wilson intervals, chance) and save a bar plot;
+5. inspect the memory checkpoint on one evaluation episode (``lerobot_policy_memoryvla.inspect_memory``):
+   what each model call reads from the bank, saved beside the bar plot as ``attention_<task>.png``.
 
     python examples/memory_demo.py [--task ShellGame] [--steps N] [--burn-in N] [--output DIR]
 """
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -25,8 +28,10 @@ from lerobot_policy_memoryvla.memory_suite.experiment import (
     TrainSettings,
     check_no_chunk_leak,
     evaluate,
+    inspect_memory,
     pooled,
     slug,
+    suite_env_args,
     train,
 )
 from lerobot_policy_memoryvla.memory_suite.record import record
@@ -178,6 +183,16 @@ def main() -> None:
                     )
                 ]
             )
+        clock.log(f"{task}: inspecting the memory of {row['memory']['checkpoint']} on one episode")
+        (episode,) = inspect_memory(
+            Path(row["memory"]["checkpoint"]),
+            suite_env_args(task, suite),
+            args.output / f"inspect_{slug(task)}",
+            clock,
+            seed=EVAL_SEEDS[0],
+        )
+        row["inspected"] = str(episode)
+        shutil.copy(episode / "attention.png", args.output / f"attention_{slug(task)}.png")
         rows.append(row)
 
     (args.output / "results.md").write_text(table(rows) + "\n")
@@ -194,6 +209,10 @@ def main() -> None:
         print(f"checkpoints:  {r['memory']['checkpoint']}\n              {r['no memory']['checkpoint']}")
     print(f"eval results: {args.output}/eval_*/eval_info.json")
     print(f"table: {args.output / 'results.md'}   plot: {args.output / 'results.png'}")
+    for r in rows:
+        print(
+            f"memory inspected ({r['task']}): {r['inspected']} (attention map: attention_{slug(r['task'])}.png)"
+        )
     print(f"total time: {clock.elapsed():.0f} s")
 
 

@@ -164,14 +164,26 @@ class RetrievalBlock(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
         self.ffn_norm = nn.LayerNorm(dim)
 
+    def _heads(self, projection: nn.Linear, x: Tensor) -> Tensor:
+        return rearrange(projection(x), "b n (h d) -> b h n d", h=self.num_heads)  # [B, H, N, D/H]
+
     def forward(self, x: Tensor, keys: Tensor, values: Tensor, mask: Tensor) -> Tensor:
         # x: [B, N, D] queries; keys/values: [B, M, D] flattened bank; mask: [B, M] bool (True = attend)
-        q = rearrange(self.q_proj(x), "b n (h d) -> b h n d", h=self.num_heads)
-        k = rearrange(self.k_proj(keys), "b m (h d) -> b h m d", h=self.num_heads)
-        v = rearrange(self.v_proj(values), "b m (h d) -> b h m d", h=self.num_heads)
+        q, k, v = (
+            self._heads(self.q_proj, x),
+            self._heads(self.k_proj, keys),
+            self._heads(self.v_proj, values),
+        )
         attn = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # [B, H, N, D/H]
         x = self.attn_norm(x + rearrange(attn, "b h n d -> b n (h d)"))  # [B, N, D]
         return self.ffn_norm(x + self.ffn(x))  # [B, N, D]
+
+    def attention_weights(self, x: Tensor, keys: Tensor, mask: Tensor) -> Tensor:
+        """[B, H, N, M] the attention of the queries x over the bank's M tokens that ``forward`` applies
+        inside its fused kernel, computed again for inspection (``probe.MemoryProbe``); rows sum to 1."""
+        q, k = self._heads(self.q_proj, x), self._heads(self.k_proj, keys)  # [B, H, N, d], [B, H, M, d]
+        scores = q @ k.transpose(-1, -2) / q.shape[-1] ** 0.5  # [B, H, N, M]
+        return scores.masked_fill(~mask[:, None, None, :], float("-inf")).softmax(dim=-1)
 
 
 class GateFusion(nn.Module):

@@ -82,6 +82,10 @@ def test_demo_script_end_to_end(tmp_path):
     assert row["no memory, ensemble"]["episodes"] == row["no memory, whole chunk"]["episodes"] == 2
     assert (output / "results.png").stat().st_size > 0
     assert "with memory" in result.stdout and "results.png" in result.stdout
+    # The memory checkpoint inspected on one episode, its attention map beside the bar plot.
+    inspected = Path(row["inspected"])
+    assert json.loads((inspected / "memory.json").read_text())["calls"]
+    assert (output / "attention_shellgame.png").read_bytes() == (inspected / "attention.png").read_bytes()
 
 
 @pytest.mark.slow

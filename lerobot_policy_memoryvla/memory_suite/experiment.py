@@ -181,9 +181,15 @@ def evaluate(
 
     The evaluation seeds start far from the recorder's, so no evaluated episode was demonstrated.
     """
-    env_args = ["--env.type=memory_suite", f"--env.task={task}"]
-    env_args += [f"--env.{k}={v}" for k, v in suite.task_kwargs().items()]
+    env_args = suite_env_args(task, suite)
     return evaluate_env(checkpoint, env_args, output, clock, episodes, batch_size, seed, policy_overrides)
+
+
+def suite_env_args(task: str, suite: SuiteSettings = DEFAULTS) -> list[str]:
+    """The ``--env.*`` arguments of a memory-suite task with the ``suite`` settings."""
+    return ["--env.type=memory_suite", f"--env.task={task}"] + [
+        f"--env.{k}={v}" for k, v in suite.task_kwargs().items()
+    ]
 
 
 def evaluate_env(
@@ -212,6 +218,26 @@ def evaluate_env(
     ]
     run_cli(command, output.parent / f"{output.name}.log", clock, r"'pc_success': [\d.]+")
     return json.loads((output / "eval_info.json").read_text())["overall"]
+
+
+def inspect_memory(
+    checkpoint: Path, env_args: list[str], output: Path, clock: Clock, episodes: int = 1, seed: int = 100_000
+) -> list[Path]:
+    """The memory inspector (``python -m lerobot_policy_memoryvla.inspect_memory``) on ``episodes`` episodes
+    of the env ``env_args`` describes; returns the episodes' folders (pictures, video, memory.json)."""
+    command = [
+        sys.executable,
+        "-m",
+        "lerobot_policy_memoryvla.inspect_memory",
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        *env_args,
+        f"--n_episodes={episodes}",
+        f"--seed={seed}",
+        f"--output_dir={output}",
+    ]
+    run_cli(command, output.parent / f"{output.name}.log", clock, r"\S+: \d+ calls, written to \S+")
+    return sorted(p.parent for p in output.glob("*/memory.json"))
 
 
 def slug(text: str) -> str:
