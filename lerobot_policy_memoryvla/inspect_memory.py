@@ -150,7 +150,7 @@ def env_episodes(cfg: InspectConfig, policy, preprocessor, postprocessor) -> lis
                     )
                 env.close()
     finally:
-        preprocessor.after_step_hooks.remove(hook)
+        preprocessor.unregister_after_step_hook(hook)
     return episodes
 
 
@@ -175,7 +175,7 @@ def dataset_episode(cfg: InspectConfig, policy, preprocessor) -> list[Episode]:
                 if len(probe.calls) > len(call_steps):
                     call_steps.append(index)
     finally:
-        preprocessor.after_step_hooks.remove(hook)
+        preprocessor.unregister_after_step_hook(hook)
     return [Episode(f"episode_{spec.episode}", frames, call_steps, probe.calls, None)]
 
 
