@@ -35,7 +35,7 @@ from safetensors.torch import save_file
 
 from .action_expert import ActionExpert
 from .cognition import PerceptualCompression
-from .configuration_memoryvla import MemoryVLAConfig
+from .configuration_memoryvla import TIMESTEP_SPACINGS, MemoryVLAConfig
 from .memory import PerceptualCognitiveMemory
 from .modeling_memoryvla import MemoryVLA
 from .processor_memoryvla import MemoryVLAPromptTokenizerStep, make_memoryvla_pre_post_processors
@@ -632,7 +632,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--memory-length", type=int, help="bank capacity L, when the run config lacks it")
     parser.add_argument(
         "--timestep-spacing",
-        choices=("leading", "trailing"),
+        choices=TIMESTEP_SPACINGS,
         help="DDIM timesteps; default for memoryvla/cogact: the authors' 'leading' (90, 80, ..., 0), for "
         "openvla (a new DiT) this project's default",
     )

@@ -174,6 +174,12 @@ class MemoryVLAPromptTokenizerStep(TokenizerProcessorStep):
         self._special_ids = (bos, eos, pad)
 
 
+def _camera_of(observation: dict[str, Any], key: str):
+    if key not in observation:
+        raise KeyError(f"Camera {key!r} not in the observation (keys: {sorted(observation)}).")
+    return observation[key]
+
+
 @dataclass
 @ProcessorStepRegistry.register(name="memoryvla_resize_image")
 class MemoryVLAResizeImageStep(ObservationProcessorStep):
@@ -187,9 +193,7 @@ class MemoryVLAResizeImageStep(ObservationProcessorStep):
     size: int = 224
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
-        if self.image_key not in observation:
-            raise KeyError(f"Camera {self.image_key!r} not in the observation (keys: {sorted(observation)}).")
-        image = observation[self.image_key]
+        image = _camera_of(observation, self.image_key)
         if isinstance(image, Tensor) and image.dtype == torch.uint8:
             image = image.float() / 255  # 0-255 camera frames -> [0, 1]
         check_camera_image(image, self.image_key)
@@ -238,9 +242,7 @@ class MemoryVLACenterCropStep(ObservationProcessorStep):
         return super().__call__(transition)
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
-        if self.image_key not in observation:
-            raise KeyError(f"Camera {self.image_key!r} not in the observation (keys: {sorted(observation)}).")
-        image = observation[self.image_key]  # [..., 3, H, W] in [0, 1]
+        image = _camera_of(observation, self.image_key)  # [..., 3, H, W] in [0, 1]
         height, width = image.shape[-2:]
         scale = math.sqrt(self.area)
         crop_h, crop_w = int(height * scale), int(width * scale)  # the authors' rounding (down)
