@@ -53,7 +53,7 @@ $(LIBERO_STAMP): $(STAMP)
 	    { echo "LIBERO renders with EGL: install $(EGL_LIBS) (apt-get, as root), then retry." >&2; exit 1; }; \
 	fi
 	$(VENV)/bin/pip install --quiet -e '.[dev,libero]'
-	$(VENV)/bin/python -m lerobot_policy_memoryvla.libero_setup --smoke
+	$(VENV)/bin/python -m lerobot_policy_memoryvla.envs.libero_setup --smoke
 	@touch $@
 
 # Mikasa-Robo for lerobot-eval --env.type=mikasa, offline, on the CPU (ManiSkill3 physics, SAPIEN's Vulkan
@@ -94,7 +94,7 @@ $(MIKASA_STAMP): $(STAMP)
 	  mv $(VULKAN)/lvp_icd.json.tmp $(VULKAN)/lvp_icd.json && rm -rf $(VULKAN)/lists $(VULKAN)/cache $(VULKAN)/*.deb || \
 	    { echo "Could not fetch mesa-vulkan-drivers from bookworm-backports (see above); a machine with a GPU needs its own Vulkan driver instead." >&2; exit 1; }; \
 	fi
-	$(VENV)/bin/python -m lerobot_policy_memoryvla.mikasa check --smoke
+	$(VENV)/bin/python -m lerobot_policy_memoryvla.envs.mikasa check --smoke
 	@touch $@
 
 demo: $(STAMP)
@@ -112,12 +112,12 @@ golden: $(STAMP)
 	@if [ -z "$(REASON)" ]; then echo 'Say why the outputs change: make golden REASON="..."' >&2; exit 1; fi
 	$(VENV)/bin/python tests/golden.py --reason "$(REASON)"
 
-# The performance benchmarks (README "Performance"): tables on stdout, JSON under benchmarks/results/.
+# The performance benchmarks (benchmarks/performance/README.md): tables on stdout, JSON under benchmarks/performance/results/.
 performance: $(STAMP)
-	$(VENV)/bin/python benchmarks/memory_overhead.py
-	$(VENV)/bin/python benchmarks/episode_length.py
-	$(VENV)/bin/python benchmarks/batched_envs.py
-	$(VENV)/bin/python benchmarks/train_step.py
+	$(VENV)/bin/python -m benchmarks.performance.memory_overhead
+	$(VENV)/bin/python -m benchmarks.performance.episode_length
+	$(VENV)/bin/python -m benchmarks.performance.batched_envs
+	$(VENV)/bin/python -m benchmarks.performance.train_step
 
 summary: $(STAMP)
 	$(VENV)/bin/python -m lerobot_policy_memoryvla.summary --preset paper

@@ -1,8 +1,9 @@
 """The main job (``make demo``): memory against no memory on a non-Markovian task, on the CPU.
 
 1. record expert demonstrations of ShellGame as a LeRobotDataset (the memory-suite recorder);
-2. ``lerobot-train --policy.type=memoryvla`` the tiny preset twice: with the PCMB (memory_type=both) and
-   without it (memory_type=none and no burn-in, which only fills a bank; everything else identical);
+2. ``lerobot-train --policy.type=memoryvla`` the tiny preset twice, at the same time (one torch thread
+   each): with the PCMB (memory_type=both) and without it (memory_type=none and no burn-in, which only
+   fills a bank; everything else identical);
 3. ``lerobot-eval`` both checkpoints in the gymnasium env (``--env.type=memory_suite``) on three evaluation
    seeds, and the no-memory one also with the action ensemble and with whole chunks executed (chunks are
    memory too: with them it must still be at chance);
@@ -19,24 +20,24 @@ import argparse
 import json
 import shutil
 import time
-from dataclasses import replace
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from lerobot_policy_memoryvla.memory_suite import DEFAULTS, TASKS, make_memory_env
-from lerobot_policy_memoryvla.memory_suite.experiment import (
+from lerobot_policy_memoryvla.envs import MemorySuiteEnv, make_memory_env, record
+from lerobot_policy_memoryvla.envs.memory_suite import TASKS, check_no_chunk_leak
+from lerobot_policy_memoryvla.experiment import (
     Clock,
     TrainSettings,
-    check_no_chunk_leak,
+    bar_plot,
     evaluate,
     inspect_memory,
+    interval_cell,
     pooled,
     slug,
-    suite_env_args,
     train,
 )
-from lerobot_policy_memoryvla.memory_suite.record import record
 
-# memory_type of each variant; only the one with memory gets the burn-in.
+# memory_type of each variant (TrainSettings.with_memory_type: the burn-in only where there is a bank).
 VARIANTS = {"memory": "both", "no memory": "none"}
 EVAL_SEEDS = (100_000, 200_000, 300_000)  # each: other episodes and other diffusion noise
 ENSEMBLE_HORIZON = (
@@ -45,45 +46,9 @@ ENSEMBLE_HORIZON = (
 
 
 def plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(3.0 + 1.6 * len(rows), 3.8))
-    width = 0.3
-    for i, row in enumerate(rows):
-        first = i == 0
-        bars = (
-            (-width / 2, "memory", "tab:blue", "with memory (PCMB)"),
-            (width / 2, "no memory", "tab:gray", "without memory"),
-        )
-        for offset, key, color, label in bars:
-            rate, (low, high) = row[key]["success"], row[key]["interval"]
-            ax.bar(i + offset, rate, width, color=color, label=label if first else None)
-            ax.errorbar(i + offset, rate, yerr=[[rate - low], [high - rate]], color="black", capsize=3)
-            ax.text(i + offset, high + 2, f"{rate:.0f}%", ha="center", fontsize=9)
-        ax.hlines(
-            row["chance"],
-            i - width,
-            i + width,
-            colors="black",
-            linestyles="--",
-            label="chance" if first else None,
-        )
-    ax.set_xticks(range(len(rows)), [r["task"] for r in rows])
-    ax.set_xlim(-0.7, len(rows) - 0.3)
-    ax.set_ylabel("success rate (%), 95% interval")
-    ax.set_ylim(0, 115)
-    ax.set_title(f"MemoryVLA (tiny), {rows[0]['memory']['episodes']} eval episodes each", fontsize=10)
-    ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-
-
-def cell(result: dict) -> str:
-    low, high = result["interval"]
-    return f"{result['success']:.1f}% [{low:.1f}, {high:.1f}] (n={result['episodes']})"
+    groups = {r["task"]: {"with memory (PCMB)": r["memory"], "without memory": r["no memory"]} for r in rows}
+    title = f"MemoryVLA (tiny), {rows[0]['memory']['episodes']} eval episodes each"
+    bar_plot(groups, {r["task"]: r["chance"] for r in rows}, path, title)
 
 
 def table(rows: list[dict]) -> str:
@@ -94,8 +59,8 @@ def table(rows: list[dict]) -> str:
     ]
     for r in rows:
         lines.append(
-            f"| {r['task']} | {cell(r['memory'])} | {cell(r['no memory'])} | {cell(r['no memory, ensemble'])} "
-            f"| {cell(r['no memory, whole chunk'])} | {r['chance']:.1f}% |"
+            f"| {r['task']} | {interval_cell(r['memory'])} | {interval_cell(r['no memory'])} | {interval_cell(r['no memory, ensemble'])} "
+            f"| {interval_cell(r['no memory, whole chunk'])} | {r['chance']:.1f}% |"
         )
     return "\n".join(lines)
 
@@ -123,74 +88,97 @@ def main() -> None:
     if args.output.exists():
         raise SystemExit(f"{args.output} exists: remove it or choose another --output")
     settings = TrainSettings(
-        steps=args.steps, batch_size=args.batch_size, lr=args.lr, memory_burn_in=args.burn_in
+        steps=args.steps, batch_size=args.batch_size, lr=args.lr, memory_burn_in=args.burn_in, threads=1
     )
-    suite = DEFAULTS  # the recorder and every evaluation use the same suite settings
-    check_no_chunk_leak(suite, settings.chunk_size, ENSEMBLE_HORIZON)
+    check_no_chunk_leak(MemorySuiteEnv().settings, settings.chunk_size, ENSEMBLE_HORIZON)
 
     clock = Clock()
+    phases: dict[str, float] = {}
     rows = []
     for task in args.task or ["ShellGame"]:
+        env = MemorySuiteEnv(task=task)  # the recorder and every evaluation use the same env settings
         dataset = args.output / f"data_{slug(task)}"
         clock.log(f"{task}: recording {args.episodes} expert episodes -> {dataset}")
-        record(task, args.episodes, dataset, repo_id=f"local/{dataset.name}", settings=suite)
+        started = clock.elapsed()
+        record(env, args.episodes, dataset, repo_id=f"local/{dataset.name}")
+        phases[f"{task}: recording"] = clock.elapsed() - started
         row = {"task": task, "chance": 100 * make_memory_env(task).unwrapped.chance}
-        for name, memory_type in VARIANTS.items():
+
+        def variant(name: str, memory_type: str, env=env, task=task, dataset=dataset) -> dict:
+            """Train one variant and evaluate it on every seed (the no-memory one also with the action
+            ensemble and with whole chunks: chunks and the ensemble are memory too, it must stay at chance
+            with both)."""
             tag = f"{slug(task)}_{memory_type}"
-            variant = replace(
-                settings,
-                memory_burn_in=settings.memory_burn_in if memory_type != "none" else 0,
-                policy_overrides={**settings.policy_overrides, "memory_type": memory_type},
-            )
+            trained = settings.with_memory_type(memory_type)
             clock.log(
                 f"{task}: lerobot-train memoryvla (tiny), memory_type={memory_type}, burn-in "
-                f"{variant.memory_burn_in}, {settings.steps} steps"
+                f"{trained.memory_burn_in or 0}, {settings.steps} steps"
             )
-            checkpoint = train(dataset, args.output / f"train_{tag}", variant, clock)
-            runs = []
-            for seed in EVAL_SEEDS:
-                clock.log(f"{task}: lerobot-eval {checkpoint} on {args.eval_episodes} episodes, seed {seed}")
-                runs.append(
-                    evaluate(
-                        checkpoint,
-                        task,
-                        args.output / f"eval_{tag}_{seed}",
-                        clock,
-                        args.eval_episodes,
-                        suite=suite,
-                        seed=seed,
+            started = clock.elapsed()
+            checkpoint = train(dataset, args.output / f"train_{tag}", trained, clock)
+            phases[f"{task}: training, {name}"] = clock.elapsed() - started
+            started = clock.elapsed()
+            results = {
+                name: {
+                    **pooled(
+                        [
+                            evaluate(
+                                checkpoint,
+                                env,
+                                args.output / f"eval_{tag}_{seed}",
+                                clock,
+                                args.eval_episodes,
+                                seed=seed,
+                                threads=1,
+                            )
+                            for seed in EVAL_SEEDS
+                        ]
+                    ),
+                    "checkpoint": str(checkpoint),
+                }
+            }
+            if memory_type == "none":
+                for extra, overrides in (
+                    (
+                        "no memory, ensemble",
+                        {"action_ensemble": "true", "ensemble_horizon": str(ENSEMBLE_HORIZON)},
+                    ),
+                    ("no memory, whole chunk", {"n_action_steps": str(settings.chunk_size)}),
+                ):
+                    out = args.output / f"eval_{slug(task)}_{slug(extra)}"
+                    results[extra] = pooled(
+                        [
+                            evaluate(
+                                checkpoint,
+                                env,
+                                out,
+                                clock,
+                                args.eval_episodes,
+                                policy_overrides=overrides,
+                                threads=1,
+                            )
+                        ]
                     )
-                )
-            row[name] = {**pooled(runs), "checkpoint": str(checkpoint)}
-        # Chunks and the ensemble are memory too: the no-memory policy must stay at chance with both.
-        no_memory = row["no memory"]["checkpoint"]
-        for name, overrides in (
-            ("no memory, ensemble", {"action_ensemble": "true", "ensemble_horizon": str(ENSEMBLE_HORIZON)}),
-            ("no memory, whole chunk", {"n_action_steps": str(settings.chunk_size)}),
-        ):
-            clock.log(f"{task}: lerobot-eval {no_memory} with {overrides}")
-            out = args.output / f"eval_{slug(task)}_{slug(name)}"
-            row[name] = pooled(
-                [
-                    evaluate(
-                        no_memory,
-                        task,
-                        out,
-                        clock,
-                        args.eval_episodes,
-                        suite=suite,
-                        policy_overrides=overrides,
-                    )
-                ]
-            )
+            phases[f"{task}: evaluations, {name}"] = clock.elapsed() - started
+            return results
+
+        # The two variants train and evaluate at the same time, one torch thread each (threads=1): on two
+        # cores that is 1.7x faster than one after the other with both threads each. (Two runs of two
+        # threads each on two cores are far slower than either: their threads spin against each other.)
+        with ThreadPoolExecutor(len(VARIANTS)) as pool:
+            jobs = [pool.submit(variant, name, memory_type) for name, memory_type in VARIANTS.items()]
+            for job in jobs:
+                row.update(job.result())
         clock.log(f"{task}: inspecting the memory of {row['memory']['checkpoint']} on one episode")
+        started = clock.elapsed()
         (episode,) = inspect_memory(
             Path(row["memory"]["checkpoint"]),
-            suite_env_args(task, suite),
+            env,
             args.output / f"inspect_{slug(task)}",
             clock,
             seed=EVAL_SEEDS[0],
         )
+        phases[f"{task}: memory inspection"] = clock.elapsed() - started
         row["inspected"] = str(episode)
         shutil.copy(episode / "attention.png", args.output / f"attention_{slug(task)}.png")
         rows.append(row)
@@ -213,6 +201,10 @@ def main() -> None:
         print(
             f"memory inspected ({r['task']}): {r['inspected']} (attention map: attention_{slug(r['task'])}.png)"
         )
+    print(
+        "phases (s; the two variants' training and evaluations overlap): "
+        + ", ".join(f"{name} {seconds:.0f}" for name, seconds in phases.items())
+    )
     print(f"total time: {clock.elapsed():.0f} s")
 
 

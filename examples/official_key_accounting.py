@@ -10,8 +10,6 @@ import argparse
 import json
 from pathlib import Path
 
-from lerobot.configs.types import FeatureType, PolicyFeature
-
 from lerobot_policy_memoryvla import MemoryVLAConfig
 from lerobot_policy_memoryvla.convert import (
     PUBLISHED_KINDS,
@@ -38,11 +36,14 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for name, source in PUBLISHED_KINDS.items():
         shapes = {f"{sub}.{k}": tuple(v) for sub, keys in official[name].items() for k, v in keys.items()}
-        base = MemoryVLAConfig(
-            preset="paper", device="cpu", image_key="observation.images.image", gripper_index=6
+        base = MemoryVLAConfig.for_camera(
+            "observation.images.image",
+            image_size=256,
+            preset="paper",
+            device="cpu",
+            image_key="observation.images.image",
+            gripper_index=6,
         )
-        base.input_features = {"observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 256, 256))}
-        base.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
         config, inferred, assumed = infer_config(source, Checkpoint(shapes, None, {}, None, name), base)
         result = account(source, shapes, expected_shapes(config))
         dropped = sum(len(v) for v in result.dropped.values())

@@ -8,6 +8,8 @@ tokens p~ ("perception attention"). Noise schedules and DDIM sampling come from 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
@@ -15,6 +17,8 @@ from diffusers.models.embeddings import get_timestep_embedding
 from einops import repeat
 from timm.layers import Attention, Mlp
 from torch import Tensor, nn
+
+from .configuration_memoryvla import ConfigSpec
 
 
 def _tanh_gelu() -> nn.Module:
@@ -59,19 +63,19 @@ class DiTBlock(nn.Module):
         self.norm1 = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
         self.attn = Attention(hidden_size, num_heads=num_heads, qkv_bias=True)
         if perception_attention:
-            self.norm3 = nn.LayerNorm(hidden_size, eps=1e-6)  # affine, unlike norm1/norm2
-            self.per_attn = nn.MultiheadAttention(hidden_size, num_heads, batch_first=True)
+            self.norm_perception = nn.LayerNorm(hidden_size, eps=1e-6)  # affine, unlike norm1/norm2
+            self.perception_attention = nn.MultiheadAttention(hidden_size, num_heads, batch_first=True)
         else:
-            self.norm3 = self.per_attn = None
+            self.norm_perception = self.perception_attention = None
         self.norm2 = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
         self.mlp = Mlp(hidden_size, int(hidden_size * mlp_ratio), act_layer=_tanh_gelu)
 
     def forward(self, x: Tensor, perception: Tensor | None) -> Tensor:
         # x: [B, 1+T, hidden]; perception: [B, N_p, hidden]
         x = x + self.attn(self.norm1(x))
-        if self.per_attn is not None:
-            h = self.norm3(x)
-            x = x + self.per_attn(h, perception, perception, need_weights=False)[0]
+        if self.perception_attention is not None:
+            h = self.norm_perception(x)
+            x = x + self.perception_attention(h, perception, perception, need_weights=False)[0]
         return x + self.mlp(self.norm2(x))
 
 
@@ -85,31 +89,53 @@ class FinalLayer(nn.Module):
         return self.linear(self.norm_final(x))
 
 
+@dataclass(frozen=True)
+class DiTSpec(ConfigSpec):
+    """The DiT's sizes: the config fields (and properties) of these names, documented in ``MemoryVLAConfig``;
+    ``DiTSpec.from_config(config)``."""
+
+    action_dim: int
+    chunk_size: int
+    cognitive_dim: int
+    perceptual_dim: int
+    dit_hidden_size: int
+    dit_depth: int
+    dit_num_heads: int
+    dit_mlp_ratio: float
+    perception_attention: bool
+
+
+@dataclass(frozen=True)
+class DiffusionSpec(ConfigSpec):
+    """Training noise and sampling schedule: the config fields of these names, documented (with their
+    defaults) in ``MemoryVLAConfig``; ``DiffusionSpec.from_config(config)``."""
+
+    num_train_timesteps: int
+    beta_schedule: str
+    repeated_diffusion_steps: int
+    cfg_dropout: float
+    timestep_spacing: str
+    clip_sample: bool
+
+
 class DiffusionTransformer(nn.Module):
     """Predicts the noise of a noisy action chunk given the fused cognitive and perceptual tokens."""
 
-    def __init__(
-        self,
-        action_dim: int,
-        chunk_size: int,
-        cognitive_dim: int,
-        perceptual_dim: int,
-        hidden_size: int = 1024,
-        depth: int = 24,
-        num_heads: int = 16,
-        mlp_ratio: float = 4.0,
-        perception_attention: bool = True,
-    ):
+    def __init__(self, spec: DiTSpec):
         super().__init__()
-        self.x_embedder = nn.Linear(action_dim, hidden_size)
+        hidden_size = spec.dit_hidden_size
+        self.x_embedder = nn.Linear(spec.action_dim, hidden_size)
         self.t_embedder = TimestepEmbedder(hidden_size)
-        self.z_embedder = CognitionEmbedder(cognitive_dim, hidden_size)
-        self.per_token_embedder = nn.Linear(perceptual_dim, hidden_size) if perception_attention else None
-        self.positional_embedding = nn.Parameter(torch.zeros(1 + chunk_size, hidden_size))
-        self.blocks = nn.ModuleList(
-            DiTBlock(hidden_size, num_heads, mlp_ratio, perception_attention) for _ in range(depth)
+        self.cognition_embedder = CognitionEmbedder(spec.cognitive_dim, hidden_size)
+        self.perception_embedder = (
+            nn.Linear(spec.perceptual_dim, hidden_size) if spec.perception_attention else None
         )
-        self.final_layer = FinalLayer(hidden_size, action_dim)
+        self.positional_embedding = nn.Parameter(torch.zeros(1 + spec.chunk_size, hidden_size))
+        self.blocks = nn.ModuleList(
+            DiTBlock(hidden_size, spec.dit_num_heads, spec.dit_mlp_ratio, spec.perception_attention)
+            for _ in range(spec.dit_depth)
+        )
+        self.final_layer = FinalLayer(hidden_size, spec.action_dim)
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -122,9 +148,9 @@ class DiffusionTransformer(nn.Module):
         for layer in (self.t_embedder.mlp[0], self.t_embedder.mlp[2]):
             nn.init.normal_(layer.weight, std=0.02)
         for block in self.blocks:
-            if block.per_attn is not None:  # perception attention starts as a no-op
-                nn.init.zeros_(block.per_attn.out_proj.weight)
-                nn.init.zeros_(block.per_attn.out_proj.bias)
+            if block.perception_attention is not None:  # perception attention starts as a no-op
+                nn.init.zeros_(block.perception_attention.out_proj.weight)
+                nn.init.zeros_(block.perception_attention.out_proj.bias)
         nn.init.zeros_(self.final_layer.linear.weight)  # the first prediction is eps = 0
         nn.init.zeros_(self.final_layer.linear.bias)
 
@@ -137,54 +163,29 @@ class DiffusionTransformer(nn.Module):
         drop: Tensor | None = None,
     ) -> Tensor:
         # noisy_actions: [B, T, A]; t: [B]; cognition: [B, d_c]; perception: [B, N_p, d_p]
-        condition = self.t_embedder(t) + self.z_embedder(cognition, drop)  # [B, hidden]
+        condition = self.t_embedder(t) + self.cognition_embedder(cognition, drop)  # [B, hidden]
         x = torch.cat([condition[:, None], self.x_embedder(noisy_actions)], dim=1)  # [B, 1+T, hidden]
         x = x + self.positional_embedding  # [B, 1+T, hidden]
-        per = (
-            self.per_token_embedder(perception) if self.per_token_embedder is not None else None
+        perception = (
+            self.perception_embedder(perception) if self.perception_embedder is not None else None
         )  # [B, N_p, hidden]
         for block in self.blocks:
-            x = block(x, per)
+            x = block(x, perception)
         return self.final_layer(x[:, 1:])  # [B, T, A]
 
 
 class ActionExpert(nn.Module):
     """Diffusion training loss and DDIM sampling (with classifier-free guidance) around the DiT."""
 
-    def __init__(
-        self,
-        action_dim: int,
-        chunk_size: int,
-        cognitive_dim: int,
-        perceptual_dim: int,
-        hidden_size: int = 1024,
-        depth: int = 24,
-        num_heads: int = 16,
-        mlp_ratio: float = 4.0,
-        perception_attention: bool = True,
-        num_train_timesteps: int = 100,
-        beta_schedule: str = "squaredcos_cap_v2",
-        repeated_diffusion_steps: int = 4,
-        cfg_dropout: float = 0.1,
-        timestep_spacing: str = "trailing",
-        clip_sample: bool = True,
-    ):
+    def __init__(self, dit: DiTSpec, diffusion: DiffusionSpec):
         super().__init__()
-        self.net = DiffusionTransformer(
-            action_dim,
-            chunk_size,
-            cognitive_dim,
-            perceptual_dim,
-            hidden_size=hidden_size,
-            depth=depth,
-            num_heads=num_heads,
-            mlp_ratio=mlp_ratio,
-            perception_attention=perception_attention,
+        self.net = DiffusionTransformer(dit)
+        self.action_dim, self.chunk_size = dit.action_dim, dit.chunk_size
+        self.repeated_diffusion_steps = diffusion.repeated_diffusion_steps
+        self.cfg_dropout = diffusion.cfg_dropout
+        schedule = dict(
+            num_train_timesteps=diffusion.num_train_timesteps, beta_schedule=diffusion.beta_schedule
         )
-        self.action_dim, self.chunk_size = action_dim, chunk_size
-        self.repeated_diffusion_steps = repeated_diffusion_steps
-        self.cfg_dropout = cfg_dropout
-        schedule = dict(num_train_timesteps=num_train_timesteps, beta_schedule=beta_schedule)
         self.noise_scheduler = DDPMScheduler(prediction_type="epsilon", clip_sample=False, **schedule)
         # "trailing" starts at the last training step (pure noise under this schedule), where 1/sqrt(alpha_bar)
         # is ~2000: unclipped, the first predicted clean chunk amplifies any error of eps; clipping it to
@@ -192,8 +193,8 @@ class ActionExpert(nn.Module):
         self.sampler = DDIMScheduler(
             prediction_type="epsilon",
             set_alpha_to_one=True,
-            timestep_spacing=timestep_spacing,
-            clip_sample=clip_sample,
+            timestep_spacing=diffusion.timestep_spacing,
+            clip_sample=diffusion.clip_sample,
             clip_sample_range=1.0,
             **schedule,
         )
@@ -201,23 +202,7 @@ class ActionExpert(nn.Module):
     @classmethod
     def from_config(cls, config) -> ActionExpert:
         """The action expert a :class:`MemoryVLAConfig` describes."""
-        return cls(
-            action_dim=config.action_dim,
-            chunk_size=config.chunk_size,
-            cognitive_dim=config.cognitive_dim,
-            perceptual_dim=config.perceptual_dim,
-            hidden_size=config.dit_hidden_size,
-            depth=config.dit_depth,
-            num_heads=config.dit_num_heads,
-            mlp_ratio=config.dit_mlp_ratio,
-            perception_attention=config.perception_attention,
-            num_train_timesteps=config.num_train_timesteps,
-            beta_schedule=config.beta_schedule,
-            repeated_diffusion_steps=config.repeated_diffusion_steps,
-            cfg_dropout=config.cfg_dropout,
-            timestep_spacing=config.timestep_spacing,
-            clip_sample=config.clip_sample,
-        )
+        return cls(DiTSpec.from_config(config), DiffusionSpec.from_config(config))
 
     @property
     def num_train_timesteps(self) -> int:

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from torchvision.transforms import InterpolationMode
 from transformers import AutoConfig, AutoModel
 
-from .validation import load_pretrained
+from .checkpoints import load_pretrained
 
 
 def build_featurizer(name: str, kwargs: dict[str, Any], weights: str | None) -> nn.Module:
@@ -134,7 +134,8 @@ class VisionLanguageCognition(nn.Module):
             nn.GELU(),
             nn.Linear(llm_dim, llm_dim),
         )
-        self.per_compr = PerceptualCompression(vision_dim, perceptual_dim, squeeze_dim)
+        self.perceptual_compression = PerceptualCompression(vision_dim, perceptual_dim, squeeze_dim)
+        self.perceptual_dim = perceptual_dim
 
     @property
     def num_perceptual_tokens(self) -> int:
@@ -151,7 +152,7 @@ class VisionLanguageCognition(nn.Module):
         width = int(eos.max()) + 1  # columns after every row's EOS cannot influence it (causal LM)
         tokens, mask = tokens[:, :width], mask[:, :width]  # [B, S']
         raw = self.vision_backbone(images)  # [B, N, C]
-        p = self.per_compr(raw, self.vision_backbone.grid_size)  # [B, N_p, d_p]
+        p = self.perceptual_compression(raw, self.vision_backbone.grid_size)  # [B, N_p, d_p]
         visual = self.projector(raw)  # [B, N, d_c]
         text = self.llm.get_input_embeddings()(tokens)  # [B, S', d_c]
         inputs = torch.cat([text[:, :1], visual.to(text.dtype), text[:, 1:]], dim=1)  # [B, N+S', d_c]

@@ -1,7 +1,7 @@
 """Configuration of the MemoryVLA policy (Shi et al., ICLR 2026).
 
 Every field below is settable from the LeRobot CLIs as ``--policy.<field>=...``. Fields marked "preset"
-default to ``None`` and are filled from :data:`PRESETS` by ``preset`` (``paper``, ``small``, ``cpu`` or ``tiny``); a
+default to ``None`` and are filled from ``presets.PRESETS`` by ``preset`` (``paper``, ``small``, ``cpu`` or ``tiny``); a
 value given explicitly always wins over the preset. After ``__post_init__`` no field is ``None`` any
 more, so a saved ``config.json`` rebuilds exactly the same network without knowing about presets.
 """
@@ -9,153 +9,14 @@ more, so a saved ``config.json`` rebuilds exactly the same network without knowi
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
-from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGE
 
-# The LLaMA-2-7B architecture of the paper, as in meta-llama/Llama-2-7b-hf (its 32000-token vocabulary;
-# the Prismatic checkpoints add <PAD> and pad the embedding to 32064 rows).
-_LLAMA2_7B = {
-    "model_type": "llama",
-    "hidden_size": 4096,
-    "intermediate_size": 11008,
-    "num_hidden_layers": 32,
-    "num_attention_heads": 32,
-    "num_key_value_heads": 32,
-    "vocab_size": 32000,
-    "max_position_embeddings": 4096,
-    "rms_norm_eps": 1e-5,
-    "rope_theta": 10000.0,
-    "hidden_act": "silu",
-    "tie_word_embeddings": False,
-    "bos_token_id": 1,
-    "eos_token_id": 2,
-}
-
-# HuggingFaceTB/SmolLM2-360M: an open 360M LLaMA-architecture LM (Apache-2.0).
-_SMOLLM2_360M = {
-    "model_type": "llama",
-    "hidden_size": 960,
-    "intermediate_size": 2560,
-    "num_hidden_layers": 32,
-    "num_attention_heads": 15,
-    "num_key_value_heads": 5,
-    "head_dim": 64,
-    "vocab_size": 49152,
-    "max_position_embeddings": 8192,
-    "rms_norm_eps": 1e-5,
-    "rope_theta": 100000.0,
-    "hidden_act": "silu",
-    "tie_word_embeddings": True,
-    "bos_token_id": 0,
-    "eos_token_id": 0,
-}
-
-# A random-init LLaMA small enough for CPU tests; its vocabulary is the built-in byte-level tokenizer's
-# (256 bytes + <s>, </s>, <pad>). Init std ~1/sqrt(width): with the default 0.02 the attention outputs
-# are so small at this width that the EOS state hardly depends on the image.
-_TINY_LLAMA = {
-    "model_type": "llama",
-    "hidden_size": 64,
-    "intermediate_size": 128,
-    "num_hidden_layers": 2,
-    "num_attention_heads": 4,
-    "num_key_value_heads": 2,
-    "vocab_size": 259,
-    "max_position_embeddings": 512,
-    "rms_norm_eps": 1e-5,
-    "rope_theta": 10000.0,
-    "hidden_act": "silu",
-    "tie_word_embeddings": False,
-    "initializer_range": 0.1,
-}
-
-_TINY_VIT = {"img_size": 64, "patch_size": 16, "embed_dim": 32, "depth": 3, "num_heads": 2}  # 4x4 patch grid
-# 128 px in 16 px patches: an 8x8 grid. Mikasa-Robo's 4 cm cubes cover about 8x8 pixels of its 128 px
-# camera (with the shadow), a quarter of a patch; 8 px patches (the paper's 256 tokens) cost 3.5x the
-# training time on a 2-core CPU (2.7 against 0.75 s per step at batch 16 with the memory demo's windows).
-_CPU_VIT = {"img_size": 128, "patch_size": 16, "embed_dim": 64, "depth": 3, "num_heads": 4}
-
-PRESETS: dict[str, dict[str, Any]] = {
-    # Exactly the paper's network: DINOv2 ViT-L/14-reg4 + SigLIP SO400M/14 at 224 px, LLaMA-2-7B,
-    # 256x256 perceptual tokens, DiT-L (24 x 1024, 16 heads) with perception attention, bf16 autocast.
-    "paper": {
-        "dino_backbone": "vit_large_patch14_reg4_dinov2.lvd142m",
-        "dino_kwargs": {"img_size": 224},
-        "dino_weights": "timm",
-        "siglip_backbone": "vit_so400m_patch14_siglip_224.webli",
-        "siglip_kwargs": {},
-        "siglip_weights": "timm",
-        "image_size": 224,
-        "llm_name_or_path": "meta-llama/Llama-2-7b-hf",
-        "llm_config": _LLAMA2_7B,
-        "tokenizer_max_length": 64,
-        "perceptual_dim": 256,
-        "dit_hidden_size": 1024,
-        "dit_depth": 24,
-        "dit_num_heads": 16,
-        "dtype": "bfloat16",
-    },
-    # Fine-tunable on one 24 GB GPU: DINOv2 ViT-S/14-reg4 (22M) + SigLIP2 B/16 at 256 px (93M), both
-    # giving a 16x16 grid, SmolLM2-360M, DiT-B (12 x 768, 12 heads).
-    "small": {
-        "dino_backbone": "vit_small_patch14_reg4_dinov2.lvd142m",
-        "dino_kwargs": {"img_size": 224},
-        "dino_weights": "timm",
-        "siglip_backbone": "vit_base_patch16_siglip_256.v2_webli",
-        "siglip_kwargs": {},
-        "siglip_weights": "timm",
-        "image_size": 256,
-        "llm_name_or_path": "HuggingFaceTB/SmolLM2-360M",
-        "llm_config": _SMOLLM2_360M,
-        "tokenizer_max_length": 64,
-        "perceptual_dim": 256,
-        "dit_hidden_size": 768,
-        "dit_depth": 12,
-        "dit_num_heads": 12,
-        "dtype": "bfloat16",
-    },
-    # Random-init miniatures of the same architecture (same timm families, a LLaMA, a DiT) with the
-    # built-in byte-level tokenizer: for tests and the CPU demo, nothing is downloaded.
-    "tiny": {
-        "dino_backbone": "vit_small_patch14_reg4_dinov2",
-        "dino_kwargs": _TINY_VIT,
-        "dino_weights": None,
-        "siglip_backbone": "vit_so400m_patch14_siglip_224",
-        "siglip_kwargs": {**_TINY_VIT, "mlp_ratio": 2.0},
-        "siglip_weights": None,
-        "image_size": 64,
-        "llm_name_or_path": None,
-        "llm_config": _TINY_LLAMA,
-        "tokenizer_max_length": 112,
-        "perceptual_dim": 32,
-        "dit_hidden_size": 64,
-        "dit_depth": 2,
-        "dit_num_heads": 4,
-        "dtype": "float32",
-    },
-    # The tiny architecture at the resolution of a real simulator's camera (Mikasa-Robo, 128 px) and a
-    # little wider: trains on a 2-core CPU in about an hour. Random init, nothing downloaded.
-    "cpu": {
-        "dino_backbone": "vit_small_patch14_reg4_dinov2",
-        "dino_kwargs": _CPU_VIT,
-        "dino_weights": None,
-        "siglip_backbone": "vit_so400m_patch14_siglip_224",
-        "siglip_kwargs": {**_CPU_VIT, "mlp_ratio": 2.0},
-        "siglip_weights": None,
-        "image_size": 128,
-        "llm_name_or_path": None,
-        "llm_config": _TINY_LLAMA,
-        "tokenizer_max_length": 112,
-        "perceptual_dim": 64,
-        "dit_hidden_size": 128,
-        "dit_depth": 3,
-        "dit_num_heads": 4,
-        "dtype": "float32",
-    },
-}
+from .presets import PRESETS
 
 # The paper's random resized crop keeps this fraction of the image's area (aspect 1); evaluation crops the
 # centre of the same area.
@@ -231,7 +92,7 @@ class MemoryVLAConfig(PreTrainedConfig):
     Perceptual-Cognitive Memory Bank (section 3.3)
         memory_type: "both", "cognitive" (only the cognitive stream has memory), "perceptual" or "none"
             (the no-memory baseline: the current tokens go straight to the action expert).
-        memory_length: capacity L of each stream (entries per env row).
+        memory_length: L, the entries each stream's bank holds per env row.
         n_retrieval_layers: transformer layers of cross-attention from the current tokens to the bank.
         memory_num_heads: attention heads of those layers; 1 is the authors' single-head block.
         memory_timestep_encoding: add the sinusoidal+MLP encoding of each entry's timestep to its keys.
@@ -258,7 +119,7 @@ class MemoryVLAConfig(PreTrainedConfig):
             window alone (the bank starts empty at the window's first frame, and a window of W <= L frames
             never consolidates): the first frames of a window are then supervised with a bank that lacks
             everything before the window, which inference never sees; on the memory suite that alone kept
-            memory at 77% instead of 100% (README, the demo). The burn-in frames cost a VLM forward each
+            memory at 77% instead of 100% (docs/memory_suite.md, the demo). The burn-in frames cost a VLM forward each
             (no backward): `python benchmarks/train_step.py` measures the step cost. Needs a memory.
         memory_burn_in_stride: frames between two burn-in entries; None = `memory_stride`. A coarser stride
             reaches further back for the same cost.
@@ -466,7 +327,7 @@ class MemoryVLAConfig(PreTrainedConfig):
             if getattr(self, name) < 1:
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
         if self.memory_stride is None:
-            self.memory_stride = 1 if self.action_ensemble else self.n_action_steps
+            self.memory_stride = self.call_stride
         if self.memory_burn_in is None:
             self.memory_burn_in = 0 if self.memory_type == "none" else self.memory_length
         if self.memory_burn_in_stride is None:
@@ -524,7 +385,7 @@ class MemoryVLAConfig(PreTrainedConfig):
             # A user-chosen LM: its architecture comes from its own config.json (local dir or hub).
             from transformers import AutoConfig
 
-            from .validation import load_pretrained
+            from .checkpoints import load_pretrained
 
             self.llm_config = load_pretrained(
                 AutoConfig.from_pretrained, self.llm_name_or_path, "LLM config"
@@ -535,7 +396,26 @@ class MemoryVLAConfig(PreTrainedConfig):
         if self.tokenizer_name_or_path is None:
             self.tokenizer_name_or_path = self.llm_name_or_path
 
+    @classmethod
+    def for_camera(
+        cls, camera_key: str = OBS_IMAGE, action_dim: int = 7, image_size: int | None = None, **fields
+    ) -> MemoryVLAConfig:
+        """A config (``fields`` as for the constructor) whose policy reads the camera ``camera_key``, rendered
+        at ``image_size`` px (default: the config's ``image_size``), and predicts ``action_dim``-D actions:
+        the features ``make_policy`` sets from a dataset or env, for code that builds a policy itself."""
+        config = cls(**fields)
+        size = image_size or config.image_size
+        config.input_features = {camera_key: PolicyFeature(FeatureType.VISUAL, (3, size, size))}
+        config.output_features = {ACTION: PolicyFeature(FeatureType.ACTION, (action_dim,))}
+        return config
+
     # Derived sizes -------------------------------------------------------------------------------------
+
+    @property
+    def call_stride(self) -> int:
+        """Frames between two model calls at inference: every frame with the action ensemble, else every
+        ``n_action_steps``; the default ``memory_stride``, so that a memory timestep counts model calls."""
+        return 1 if self.action_ensemble else self.n_action_steps
 
     @property
     def cognitive_dim(self) -> int:
@@ -627,7 +507,7 @@ class MemoryVLAConfig(PreTrainedConfig):
                 "7-D actions with `gripper_index` unset: the last dimension is normalised like the others and "
                 "never binarised. For a 7-DoF arm (xyz, rotation, gripper) set --policy.gripper_index=6."
             )
-        call_stride = 1 if self.action_ensemble else self.n_action_steps
+        call_stride = self.call_stride
         if self.memory_stride != call_stride:
             calls = (
                 "the action ensemble calls the model every frame"
@@ -647,7 +527,10 @@ class MemoryVLAConfig(PreTrainedConfig):
             )
 
 
-def chunk_index_table(config: MemoryVLAConfig) -> list[list[int]]:
-    """For each supervised frame, the positions of its chunk's actions in the loaded action axis."""
-    position = {offset: i for i, offset in enumerate(config.action_delta_indices)}
-    return [[position[o + j] for j in range(config.chunk_size)] for o in config.supervised_offsets]
+class ConfigSpec:
+    """Base of a module's settings dataclass whose fields are named as the config fields they take, so that
+    the list is written once: ``Spec.from_config(config)`` copies each of them from the config."""
+
+    @classmethod
+    def from_config(cls, config: MemoryVLAConfig):
+        return cls(**{item.name: getattr(config, item.name) for item in fields(cls)})

@@ -83,25 +83,40 @@ def vlm_rules(dino_depth: int, siglip_depth: int) -> list[Rule]:
     ]
 
 
+# The authors' abbreviations appear only in the converter: per_compr, {per,cog}_mem_bank, gate_fusion_blocks, and the
+# DiT's z_embedder, per_token_embedder, norm3 and per_attn.
 MEMORY_RULES = [
-    Rule(r"per_compr\.excite\.1\.(weight|bias)", r"cognition.per_compr.excite.fc1.\1"),
-    Rule(r"per_compr\.excite\.3\.(weight|bias)", r"cognition.per_compr.excite.fc2.\1"),
-    Rule(r"per_compr\.(reduce|expand)\.weight", r"cognition.per_compr.\1.weight"),
-    Rule(
-        r"(cog|per)_mem_bank\.gate_fusion_blocks\.proj\.(weight|bias)",
-        r"memory.\1_mem_bank.gate_fusion_blocks.proj.\2",
-        negate=True,
+    Rule(r"per_compr\.excite\.1\.(weight|bias)", r"cognition.perceptual_compression.excite.fc1.\1"),
+    Rule(r"per_compr\.excite\.3\.(weight|bias)", r"cognition.perceptual_compression.excite.fc2.\1"),
+    Rule(r"per_compr\.(reduce|expand)\.weight", r"cognition.perceptual_compression.\1.weight"),
+    *(
+        rule
+        for theirs, ours in (("per", "perceptual"), ("cog", "cognitive"))
+        for rule in (
+            Rule(
+                rf"{theirs}_mem_bank\.gate_fusion_blocks\.proj\.(weight|bias)",
+                rf"memory.{ours}_stream.gate.proj.\1",
+                negate=True,
+            ),
+            Rule(rf"{theirs}_mem_bank\.(.+)", rf"memory.{ours}_stream.\1"),
+        )
     ),
-    Rule(r"(cog|per)_mem_bank\.(.+)", r"memory.\1_mem_bank.\2"),
 ]
 
 ACTION_RULES = [
     Rule(
         r"action_model\.net\.history_embedder\..+", None, "CogACT's history embedder, unused in its forward"
     ),
+    Rule(r"action_model\.net\.x_embedder\.linear\.(weight|bias)", r"action_expert.net.x_embedder.\1"),
     Rule(
-        r"action_model\.net\.(x_embedder|per_token_embedder)\.linear\.(weight|bias)",
-        r"action_expert.net.\1.\2",
+        r"action_model\.net\.per_token_embedder\.linear\.(weight|bias)",
+        r"action_expert.net.perception_embedder.\1",
+    ),
+    Rule(r"action_model\.net\.z_embedder\.(.+)", r"action_expert.net.cognition_embedder.\1"),
+    Rule(r"action_model\.net\.blocks\.(\d+)\.norm3\.(.+)", r"action_expert.net.blocks.\1.norm_perception.\2"),
+    Rule(
+        r"action_model\.net\.blocks\.(\d+)\.per_attn\.(.+)",
+        r"action_expert.net.blocks.\1.perception_attention.\2",
     ),
     Rule(r"action_model\.net\.(.+)", r"action_expert.net.\1"),
     Rule(r"ema_diffusion\..+", None, "the EMA copy of the action model (the trained weights are converted)"),
@@ -111,15 +126,21 @@ ACTION_RULES = [
 FRESH = {
     "memoryvla": [],
     "cogact": [
-        (r"cognition\.per_compr\..+", "SE bottleneck of the perceptual tokens (new in MemoryVLA)"),
+        (
+            r"cognition\.perceptual_compression\..+",
+            "SE bottleneck of the perceptual tokens (new in MemoryVLA)",
+        ),
         (r"memory\..+", "Perceptual-Cognitive Memory Bank (new in MemoryVLA)"),
         (
-            r"action_expert\.net\.(per_token_embedder\..+|blocks\.\d+\.(norm3|per_attn)\..+)",
+            r"action_expert\.net\.(perception_embedder\..+|blocks\.\d+\.(norm_perception|perception_attention)\..+)",
             "perception attention of the DiT (new in MemoryVLA; zero-initialised output)",
         ),
     ],
     "openvla": [
-        (r"cognition\.per_compr\..+", "SE bottleneck of the perceptual tokens (new in MemoryVLA)"),
+        (
+            r"cognition\.perceptual_compression\..+",
+            "SE bottleneck of the perceptual tokens (new in MemoryVLA)",
+        ),
         (r"memory\..+", "Perceptual-Cognitive Memory Bank (new in MemoryVLA)"),
         (r"action_expert\..+", "the DiT action expert (new: OpenVLA predicts action tokens)"),
     ],
@@ -462,7 +483,7 @@ def _fresh_tensors(config: MemoryVLAConfig, keys: list[str], seed: int) -> dict[
     with torch.device("meta"):
         meta = MemoryVLA(config, load_pretrained_weights=False)
     builders = {
-        "cognition.per_compr.": lambda: PerceptualCompression(
+        "cognition.perceptual_compression.": lambda: PerceptualCompression(
             meta.cognition.vision_backbone.embed_dim, config.perceptual_dim, config.perceptual_squeeze_dim
         ),
         "memory.": lambda: PerceptualCognitiveMemory.from_config(
@@ -629,7 +650,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--tokenizer", help="tokenizer folder or hub id (default: the source folder's own, else the preset's)"
     )
-    parser.add_argument("--memory-length", type=int, help="bank capacity L, when the run config lacks it")
+    parser.add_argument("--memory-length", type=int, help="memory_length (L), when the run config lacks it")
     parser.add_argument(
         "--timestep-spacing",
         choices=TIMESTEP_SPACINGS,
@@ -671,11 +692,7 @@ def main(argv: list[str] | None = None) -> int:
         f"gripper for {dataset_key or 'an unnamed dataset'}: the dataset's low / high values are sent as "
         f"{options['gripper_env_values'] or 'themselves'}"
     )
-    base = MemoryVLAConfig(**options)
-    base.input_features = {
-        args.camera_key: PolicyFeature(FeatureType.VISUAL, (3, args.image_size, args.image_size))
-    }
-    base.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    base = MemoryVLAConfig.for_camera(args.camera_key, image_size=args.image_size, **options)
     try:
         convert(args.source_type, checkpoint, args.output, base, dataset_key, dry_run=args.dry_run)
     except ConversionError as error:

@@ -11,8 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from huggingface_hub import ModelCard, ModelCardData, hf_hub_download
-from huggingface_hub.errors import RemoteEntryNotFoundError
+from huggingface_hub import ModelCard, ModelCardData
 
 CITATION = """@inproceedings{shi2026memoryvla,
   title     = {MemoryVLA: Perceptual-Cognitive Memory in Vision-Language-Action Models for Robotic Manipulation},
@@ -21,17 +20,6 @@ CITATION = """@inproceedings{shi2026memoryvla,
   booktitle = {International Conference on Learning Representations (ICLR)},
   year      = {2026}
 }"""
-
-
-def checkpoint_file(name_or_path, filename: str, **hub_kwargs) -> Path | None:
-    """Local path of ``filename`` in a checkpoint folder or hub repository; None when it has no such file."""
-    if Path(name_or_path).is_dir():
-        path = Path(name_or_path) / filename
-        return path if path.is_file() else None
-    try:
-        return Path(hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs))
-    except RemoteEntryNotFoundError:
-        return None
 
 
 def _starting_weights(config) -> str:
@@ -75,7 +63,7 @@ def model_card(
     name = repo_id or "a MemoryVLA checkpoint"
     memory = {
         "memory type": config.memory_type,
-        "bank capacity L": config.memory_length,
+        "memory_length (L, entries per stream)": config.memory_length,
         "history window (frames)": config.memory_window,
         "stride (dataset frames per entry)": config.memory_stride,
         "retrieval layers / heads": f"{config.n_retrieval_layers} / {config.memory_num_heads}",
@@ -142,8 +130,10 @@ action chunk. The bank is recurrent policy state: `policy.reset()` clears it bet
 {evaluation}
 
 ## Use
+The policy type `memoryvla` comes from the LeRobot plugin `lerobot_policy_memoryvla`, which is not on PyPI:
+install it from its source folder first.
 ```bash
-pip install lerobot_policy_memoryvla
+pip install -e path/to/lerobot_policy_memoryvla  # a clone of the plugin's repository
 lerobot-eval --policy.path={repo_id or "<this repo>"} --env.type=<env> --env.task=<task> --eval.n_episodes=50
 ```
 ```python

@@ -17,6 +17,8 @@ from diffusers.models.embeddings import get_timestep_embedding
 from einops import rearrange, repeat
 from torch import Tensor, nn
 
+from .configuration_memoryvla import ConfigSpec
+
 
 @dataclass(frozen=True)
 class MemoryBank:
@@ -31,10 +33,12 @@ class MemoryBank:
     lengths: Tensor  # [B] int64, number of filled slots
 
     @classmethod
-    def empty(cls, batch_size: int, capacity: int, num_tokens: int, dim: int, *, device=None, dtype=None):
+    def empty(
+        cls, batch_size: int, memory_length: int, num_tokens: int, dim: int, *, device=None, dtype=None
+    ):
         return cls(
-            entries=torch.zeros(batch_size, capacity, num_tokens, dim, device=device, dtype=dtype),
-            timesteps=torch.zeros(batch_size, capacity, device=device),
+            entries=torch.zeros(batch_size, memory_length, num_tokens, dim, device=device, dtype=dtype),
+            timesteps=torch.zeros(batch_size, memory_length, device=device),
             lengths=torch.zeros(batch_size, dtype=torch.long, device=device),
         )
 
@@ -43,13 +47,13 @@ class MemoryBank:
         return self.entries.shape[0]
 
     @property
-    def capacity(self) -> int:
+    def memory_length(self) -> int:
         return self.entries.shape[1]
 
     @property
     def valid(self) -> Tensor:
         """[B, L] bool: which slots hold an entry."""
-        slots = torch.arange(self.capacity, device=self.lengths.device)
+        slots = torch.arange(self.memory_length, device=self.lengths.device)
         return slots[None, :] < self.lengths[:, None]
 
     def map(self, fn) -> MemoryBank:
@@ -204,33 +208,44 @@ class GateFusion(nn.Module):
         return g * retrieved + (1 - g) * x
 
 
+@dataclass(frozen=True)
+class MemorySpec(ConfigSpec):
+    """The settings of a memory stream: the config fields of these names (documented, with their defaults,
+    in ``MemoryVLAConfig``); ``MemorySpec.from_config(config)``."""
+
+    memory_length: int
+    n_retrieval_layers: int
+    memory_num_heads: int
+    memory_timestep_encoding: bool
+    memory_fusion: str
+    memory_consolidation: str
+    memory_write: str
+    memory_entry_gradient: bool
+
+
 class MemoryStream(nn.Module):
     """Retrieval, fusion and consolidation of one stream (perceptual or cognitive)."""
 
-    def __init__(
-        self,
-        dim: int,
-        num_tokens: int,
-        capacity: int,
-        num_layers: int = 2,
-        num_heads: int = 1,
-        timestep_encoding: bool = True,
-        fusion: str = "gate",
-        consolidation: str = "merge",
-        write: str = "raw",
-        entry_gradient: bool = False,
-    ):
+    def __init__(self, dim: int, num_tokens: int, spec: MemorySpec):
         super().__init__()
-        self.dim, self.num_tokens, self.capacity = dim, num_tokens, capacity
-        self.consolidation, self.write_fused = consolidation, write == "fused"
-        self.entry_gradient = entry_gradient
-        self.retrieval_blocks = nn.ModuleList(RetrievalBlock(dim, num_heads) for _ in range(num_layers))
-        self.gate_fusion_blocks = GateFusion(dim) if fusion == "gate" else None
-        self.timestep_encoder = TimestepEncoder(dim) if timestep_encoding else None
+        self.dim, self.num_tokens, self.spec = dim, num_tokens, spec
+        self.retrieval_blocks = nn.ModuleList(
+            RetrievalBlock(dim, spec.memory_num_heads) for _ in range(spec.n_retrieval_layers)
+        )
+        self.gate = GateFusion(dim) if spec.memory_fusion == "gate" else None
+        self.timestep_encoder = TimestepEncoder(dim) if spec.memory_timestep_encoding else None
+
+    @property
+    def memory_length(self) -> int:
+        return self.spec.memory_length
+
+    @property
+    def write_fused(self) -> bool:
+        return self.spec.memory_write == "fused"
 
     def empty_bank(self, batch_size: int, *, device=None, dtype=None) -> MemoryBank:
         return MemoryBank.empty(
-            batch_size, self.capacity, self.num_tokens, self.dim, device=device, dtype=dtype
+            batch_size, self.memory_length, self.num_tokens, self.dim, device=device, dtype=dtype
         )
 
     def retrieve(self, bank: MemoryBank, x: Tensor) -> Tensor:
@@ -252,20 +267,17 @@ class MemoryStream(nn.Module):
         return h
 
     def fuse(self, x: Tensor, retrieved: Tensor, has_history: Tensor) -> Tensor:
-        if self.gate_fusion_blocks is not None:
-            fused = self.gate_fusion_blocks(x, retrieved)
-        else:
-            fused = (x + retrieved) / 2
+        fused = self.gate(x, retrieved) if self.gate is not None else (x + retrieved) / 2
         return torch.where(has_history[:, None, None], fused, x)  # empty history: exactly x
 
     def _entry(self, x: Tensor) -> Tensor:
         """What a bank stores of x: detached (the authors' training: history carries no gradient) unless
         ``entry_gradient``, where a later frame's loss also trains the encoders of the frames it read."""
-        return x if self.entry_gradient else x.detach()
+        return x if self.spec.memory_entry_gradient else x.detach()
 
     def write(self, bank: MemoryBank, x: Tensor, t: Tensor, write_mask: Tensor) -> MemoryBank:
         """Append x [B, N, D] at timestep t [B] to the rows where write_mask [B] is True, then consolidate."""
-        B, L = bank.batch_size, bank.capacity
+        B, L = bank.batch_size, bank.memory_length
         x = self._entry(x).to(bank.entries.dtype)
         entries = torch.cat([bank.entries, torch.zeros_like(bank.entries[:, :1])], dim=1)  # [B, L+1, N, D]
         times = torch.cat([bank.timesteps, torch.zeros_like(bank.timesteps[:, :1])], dim=1)  # [B, L+1]
@@ -277,7 +289,7 @@ class MemoryStream(nn.Module):
 
         # Overflowing rows (L+1 entries) drop one slot: FIFO drops the oldest, merge replaces the most
         # similar adjacent pair (i, i+1) by its average at position i (keeping t_i, the earlier one).
-        if self.consolidation == "fifo":
+        if self.spec.memory_consolidation == "fifo":
             drop = torch.zeros(B, dtype=torch.long, device=x.device)  # [B]
             keep = entries
         else:
@@ -322,7 +334,7 @@ class MemoryStream(nn.Module):
         ``frames[s]`` of window b in row b*S + s), or None when the scan is needed.
         """
         B, W = valid.shape
-        if self.write_fused or self.capacity < W:
+        if self.write_fused or self.memory_length < W:
             return None
         # LeRobot pads only before the episode start; the meta device (FLOP counting) has no values to check.
         if valid.device.type != "meta" and not bool((valid[:, 1:] >= valid[:, :-1]).all()):
@@ -355,57 +367,37 @@ class PerceptualCognitiveMemory(nn.Module):
         perceptual_dim: int,
         num_perceptual_tokens: int,
         cognitive_dim: int,
-        memory_type: str = "both",
-        capacity: int = 16,
-        num_layers: int = 2,
-        num_heads: int = 1,
-        timestep_encoding: bool = True,
-        fusion: str = "gate",
-        consolidation: str = "merge",
-        write: str = "raw",
-        entry_gradient: bool = False,
+        memory_type: str,
+        spec: MemorySpec,
     ):
         super().__init__()
-        common = dict(
-            capacity=capacity,
-            num_layers=num_layers,
-            num_heads=num_heads,
-            timestep_encoding=timestep_encoding,
-            fusion=fusion,
-            consolidation=consolidation,
-            write=write,
-            entry_gradient=entry_gradient,
-        )
         use_perceptual = memory_type in ("both", "perceptual")
         use_cognitive = memory_type in ("both", "cognitive")
-        self.per_mem_bank = (
-            MemoryStream(perceptual_dim, num_perceptual_tokens, **common) if use_perceptual else None
+        self.perceptual_stream = (
+            MemoryStream(perceptual_dim, num_perceptual_tokens, spec) if use_perceptual else None
         )
-        self.cog_mem_bank = MemoryStream(cognitive_dim, 1, **common) if use_cognitive else None
+        self.cognitive_stream = MemoryStream(cognitive_dim, 1, spec) if use_cognitive else None
 
     @classmethod
     def from_config(cls, config, num_perceptual_tokens: int) -> PerceptualCognitiveMemory:
         """The PCMB a :class:`MemoryVLAConfig` describes."""
         return cls(
-            perceptual_dim=config.perceptual_dim,
-            num_perceptual_tokens=num_perceptual_tokens,
-            cognitive_dim=config.cognitive_dim,
-            memory_type=config.memory_type,
-            capacity=config.memory_length,
-            num_layers=config.n_retrieval_layers,
-            num_heads=config.memory_num_heads,
-            timestep_encoding=config.memory_timestep_encoding,
-            fusion=config.memory_fusion,
-            consolidation=config.memory_consolidation,
-            write=config.memory_write,
-            entry_gradient=config.memory_entry_gradient,
+            config.perceptual_dim,
+            num_perceptual_tokens,
+            config.cognitive_dim,
+            config.memory_type,
+            MemorySpec.from_config(config),
         )
+
+    def streams(self) -> list[MemoryStream]:
+        """The streams with memory (none for memory_type="none")."""
+        return [s for s in (self.perceptual_stream, self.cognitive_stream) if s is not None]
 
     def empty_state(self, batch_size: int, *, device=None, dtype=None) -> MemoryState:
         def bank(stream):
             return None if stream is None else stream.empty_bank(batch_size, device=device, dtype=dtype)
 
-        return MemoryState(perceptual=bank(self.per_mem_bank), cognitive=bank(self.cog_mem_bank))
+        return MemoryState(perceptual=bank(self.perceptual_stream), cognitive=bank(self.cognitive_stream))
 
     def forward(
         self,
@@ -450,7 +442,7 @@ class PerceptualCognitiveMemory(nn.Module):
         when the banks are known without the scan (see ``MemoryStream.window_banks``); else None."""
         B, S = valid.shape[0], len(frames)
         out = []
-        for stream, x in ((self.per_mem_bank, p), (self.cog_mem_bank, c)):
+        for stream, x in ((self.perceptual_stream, p), (self.cognitive_stream, c)):
             readers = x[:, frames]  # [B, S, N, D]
             if stream is None:
                 out.append(readers)
@@ -493,8 +485,8 @@ class PerceptualCognitiveMemory(nn.Module):
         if write_mask is None:
             write_mask = torch.ones(p.shape[0], dtype=torch.bool, device=p.device)
         perceptual = cognitive = None
-        if self.per_mem_bank is not None:
-            p, perceptual = self.per_mem_bank(state.perceptual, p, t, write_mask)
-        if self.cog_mem_bank is not None:
-            c, cognitive = self.cog_mem_bank(state.cognitive, c, t, write_mask)
+        if self.perceptual_stream is not None:
+            p, perceptual = self.perceptual_stream(state.perceptual, p, t, write_mask)
+        if self.cognitive_stream is not None:
+            c, cognitive = self.cognitive_stream(state.cognitive, c, t, write_mask)
         return p, c, MemoryState(perceptual=perceptual, cognitive=cognitive)

@@ -1,79 +1,41 @@
-"""MemoryVLA as a LeRobot policy.
+"""MemoryVLA as a LeRobot policy: the network (cognition -> PCMB -> action expert) and the policy glue
+(``select_action``, ``predict_action_chunk``, ``forward``, ``reset``).
 
-The Perceptual-Cognitive Memory Bank is recurrent policy state: one bank row per env, one memory step per
-model call, cleared by ``reset()``. Training rebuilds the bank per sample from a history window of
-``memory_window`` frames loaded through the delta indices, scanning the window with the same memory step
-that inference uses.
+The Perceptual-Cognitive Memory Bank is recurrent policy state (``RolloutState``): one bank row per env,
+one memory step per model call, cleared by ``reset()``. Training rebuilds the bank per sample from a
+history window loaded through the delta indices (``training_window``), scanning it with the same memory
+step that inference uses. Checkpoint files are read and checked in ``checkpoints``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import os
-from pathlib import Path
 
 import torch
-import torchvision.transforms.v2.functional as TF
 from einops import repeat
-from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
-from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
-from safetensors import safe_open
+from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor, nn
-from torchvision.transforms import RandomResizedCrop
 
 from .action_expert import ActionExpert
+from .checkpoints import check_checkpoint, load_starting_points
 from .cognition import DinoSigLIPBackbone, VisionLanguageCognition, build_featurizer, build_llm
-from .configuration_memoryvla import AUGMENT_CROP_AREA, MemoryVLAConfig, chunk_index_table
+from .configuration_memoryvla import MemoryVLAConfig
 from .distributed import (
     fp32_fsdp_reductions_and_buffers,
     lazy_parameters,
     loads_weights_elsewhere,
     materialise_lazily,
 )
-from .ensemble import EnsembleState
-from .hub import checkpoint_file, model_card, read_eval_info
+from .hub import model_card, read_eval_info
 from .memory import MemoryState, PerceptualCognitiveMemory
-from .processor_memoryvla import check_saved_processors
-from .validation import check_camera_image, check_finite
-
-# What each starting-point field of the config initialises (state-dict prefixes of the policy). The VLM
-# includes the SE bottleneck: trained in a MemoryVLA checkpoint, the converter's own init in a CogACT or
-# OpenVLA conversion (which has none), so a converted starting point changes nothing there.
-_STARTING_POINTS = {
-    "pretrained_vlm": ("model.cognition.",),
-    "pretrained_action_expert": ("model.action_expert.",),
-}
-_HUB_KWARGS = ("revision", "cache_dir", "force_download", "proxies", "token", "local_files_only")
-# The first weight that depends on the action size: Linear(action_dim -> hidden) of the DiT.
-_ACTION_INPUT_WEIGHT = "model.action_expert.net.x_embedder.weight"
-
-
-def _check_weights_file(path: Path, config: MemoryVLAConfig) -> None:
-    """Reads only the header of ``model.safetensors``: readable and complete, and its action layers have
-    the config's action size (a mismatch otherwise surfaces as a list of size errors of the load)."""
-    try:
-        with safe_open(path, "pt") as f:
-            names = set(f.keys())
-            action_in = (
-                f.get_slice(_ACTION_INPUT_WEIGHT).get_shape() if _ACTION_INPUT_WEIGHT in names else None
-            )
-    except Exception as error:  # safetensors raises its own error type for every kind of damage
-        raise ValueError(
-            f"{path} ({path.stat().st_size} bytes) is not a readable safetensors file, truncated or corrupt "
-            f"({error}); copy or download it again."
-        ) from error
-    if action_in is None:
-        raise KeyError(f"{path} has no {_ACTION_INPUT_WEIGHT!r}: it is not a MemoryVLA policy's weights.")
-    if action_in[1] != config.action_dim:
-        raise ValueError(
-            f"{path} predicts {action_in[1]}-D actions, but output_features['action'] asks for "
-            f"{config.action_dim}-D (make_policy takes it from the env or dataset): the checkpoint was "
-            "trained for another action space."
-        )
+from .rollout import RolloutState
+from .training_window import TrainingWindows, chunk_index_table, episode_table, training_windows
+from .validation import check_camera_image
 
 
 class MemoryVLA(nn.Module):
@@ -102,6 +64,25 @@ class MemoryVLA(nn.Module):
         self.action_expert = ActionExpert.from_config(config)
         vision.requires_grad_(not config.freeze_vision_backbones)
         llm.requires_grad_(not config.freeze_llm)
+
+    def encode(self, images: Tensor, valid: Tensor, tokens: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Working-memory tokens of B x F frames ``images`` [B, F, 3, H, W] with the prompt ``tokens`` and
+        ``mask`` [B, S] of each sample: p [B, F, N_p, d_p], c [B, F, 1, d_c]. Only real frames (``valid``
+        [B, F]) go through the VLM; padded slots (before the episode start) are neither written to the bank
+        nor supervised, so their tokens are never read: they stay zero."""
+        B, F = valid.shape
+        real = valid.flatten().nonzero().squeeze(1)  # [R] indices into B*F
+        p = images.new_zeros(B * F, self.cognition.num_perceptual_tokens, self.cognition.perceptual_dim)
+        c = images.new_zeros(B * F, 1, self.cognition.cognitive_dim)
+        if real.numel():
+            tokens = repeat(tokens, "b s -> (b f) s", f=F).index_select(0, real)  # [R, S]
+            mask = repeat(mask, "b s -> (b f) s", f=F).index_select(0, real)  # [R, S]
+            p_real, c_real = self.cognition(
+                images.flatten(0, 1).index_select(0, real), tokens, mask
+            )  # [R, N_p, d_p], [R, 1, d_c]
+            p = p.to(p_real.dtype).index_copy(0, real, p_real)
+            c = c.to(c_real.dtype).index_copy(0, real, c_real)
+        return p.unflatten(0, (B, F)), c.unflatten(0, (B, F))
 
     def window_loss(
         self,
@@ -147,53 +128,6 @@ class MemoryVLA(nn.Module):
         return (
             loss.new_zeros(B * len(supervised)).index_copy(0, real, loss).view(B, len(supervised))
         )  # [B, S]
-
-
-def augment_windows(images: Tensor, scope: str = "window") -> Tensor:
-    """The paper's training augmentation, drawn once per window and applied to all of its frames
-    (``scope="window"``) or drawn for every frame (``scope="frame"``).
-
-    Random resized crop of 90% of the area (aspect 1; evaluation takes the centre crop of that area),
-    additive brightness +-0.2, contrast and saturation x[0.8, 1.2], hue +-0.05, in this order.
-    images: [B, W, 3, H, W] in [0, 1].
-    """
-    if scope == "frame":  # every frame a window of its own
-        return augment_windows(images.flatten(0, 1)[:, None]).view_as(images)
-    size = list(images.shape[-2:])
-    out = []
-    for window in images:  # [W, 3, H, W]
-        top, left, height, width = RandomResizedCrop.get_params(
-            window, scale=(AUGMENT_CROP_AREA, AUGMENT_CROP_AREA), ratio=(1.0, 1.0)
-        )
-        x = TF.resized_crop(window, top, left, height, width, size, antialias=True)
-        x = (x + torch.empty(()).uniform_(-0.2, 0.2).item()).clamp(0, 1)
-        x = TF.adjust_contrast(x, torch.empty(()).uniform_(0.8, 1.2).item())
-        x = TF.adjust_saturation(x, torch.empty(()).uniform_(0.8, 1.2).item())
-        x = TF.adjust_hue(x, torch.empty(()).uniform_(-0.05, 0.05).item())
-        out.append(x)
-    return torch.stack(out)
-
-
-def frame_loss_weights(
-    frame: Tensor, length: Tensor, supervised_offsets: list[int], mean_length: float | None = None
-) -> Tensor:
-    """[B, S] loss weight of each supervised frame of B windows that end at frame ``frame`` [B] of
-    episodes of ``length`` [B] frames (the window's ``supervised_offsets``, <= 0, relative to its end).
-
-    Windows end at uniformly sampled frames, so frame j of an episode of n frames is supervised by the
-    windows ending at j - o for the offsets o with j - o < n: ``count(j)`` of them, W mid-episode but fewer
-    near the episode's end. Weighting it by 1 / count(j) gives every frame the same total weight, 1 (the
-    sum over the windows that hold it), and a sample's weights sum to 1 on average. With ``mean_length``,
-    each weight is also scaled by mean_length / n: every episode then has the same total weight instead.
-    Padding slots before the episode start (j < 0) get 0.
-    """
-    offsets = torch.tensor(supervised_offsets, device=frame.device, dtype=frame.dtype)  # [S]
-    j = frame[:, None] + offsets  # [B, S] the supervised frames
-    count = ((j[:, :, None] - offsets) < length[:, None, None]).sum(-1)  # [B, S], >= 1 for real frames
-    weight = torch.where(j >= 0, 1.0 / count.clamp(min=1), 0.0)  # [B, S]
-    if mean_length is not None:
-        weight = weight * (mean_length / length[:, None])
-    return weight.float()
 
 
 class MemoryVLAPolicy(PreTrainedPolicy):
@@ -244,44 +178,24 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         if episodes is not None:
             self.set_episodes(episodes["episode_index"], episodes["dataset_from_index"], episodes["length"])
         if load_pretrained_weights:
-            self._load_starting_points()
+            load_starting_points(self)
         if config.compile_model:  # in place: parameter names and checkpoints stay the same
-            for module in (
-                self.model.action_expert.net,
-                self.model.memory.per_mem_bank,
-                self.model.memory.cog_mem_bank,
-            ):
-                if module is not None:
-                    module.compile(dynamic=True)
+            for module in (self.model.action_expert.net, *self.model.memory.streams()):
+                module.compile(dynamic=True)
         self.register_buffer("_chunk_index", torch.tensor(chunk_index_table(config)), persistent=False)
-        self._clear_state()
+        self._rollout: RolloutState | None = None
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: MemoryVLAConfig | None = None, **kwargs):
-        """Load a checkpoint (local folder or hub id), checked before the network is built: the config is
-        a MemoryVLA one, ``model.safetensors`` is complete and predicts the config's action size (which
-        ``make_policy`` sets from the env), and the saved processors hold every step the policy needs."""
+        """Load a checkpoint (local folder or hub id), checked before the network is built (see
+        ``checkpoints.check_checkpoint``)."""
         # All weights are in the checkpoint: do not fetch the backbones again, and load strictly.
         kwargs.setdefault("load_pretrained_weights", False)
         kwargs.setdefault("strict", True)
-        hub = {k: kwargs[k] for k in _HUB_KWARGS if k in kwargs}
-        if config is None:
-            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
-        if not isinstance(config, MemoryVLAConfig):
-            raise TypeError(
-                f"{pretrained_name_or_path} holds a {getattr(config, 'type', type(config).__name__)!r} policy, "
-                "not a MemoryVLA one; load it with its own policy class (lerobot's make_policy picks it)."
-            )
-
-        def resolve(filename: str) -> Path | None:
-            return checkpoint_file(pretrained_name_or_path, filename, **hub)
-
-        weights = resolve(SAFETENSORS_SINGLE_FILE)
-        if weights is None:
-            raise FileNotFoundError(f"{pretrained_name_or_path} has no {SAFETENSORS_SINGLE_FILE}.")
-        _check_weights_file(weights, config)
         # lerobot-train hands the dataset's statistics over and replaces the saved ones with them.
-        check_saved_processors(config, resolve, require_action_stats=kwargs.get("dataset_stats") is None)
+        config = check_checkpoint(
+            pretrained_name_or_path, config, kwargs, require_action_stats=kwargs.get("dataset_stats") is None
+        )
         return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     @classmethod
@@ -295,57 +209,11 @@ class MemoryVLAPolicy(PreTrainedPolicy):
             return model
         return super()._load_as_safetensor(model, model_file, map_location, strict)
 
-    def _load_starting_points(self) -> None:
-        """Initialises a fresh policy from converted checkpoints (``pretrained_vlm``,
-        ``pretrained_action_expert``), one tensor at a time, every key and shape checked."""
-        own = self.state_dict()
-        for field, prefixes in _STARTING_POINTS.items():
-            source = getattr(self.config, field)
-            if source is None:
-                continue
-            try:
-                weights = checkpoint_file(source, SAFETENSORS_SINGLE_FILE)
-            except Exception as error:  # not a folder here, and no hub repository could be read
-                raise FileNotFoundError(
-                    f"`{field}` {source!r} is neither a local checkpoint folder nor a reachable hub repository; "
-                    "make one with `python -m lerobot_policy_memoryvla.convert` (README: Start from pretrained weights)."
-                ) from error
-            if weights is None:
-                raise FileNotFoundError(f"`{field}` {source!r} has no {SAFETENSORS_SINGLE_FILE}.")
-            wanted = [k for k in own if k.startswith(prefixes)]
-            with safe_open(weights, "pt") as f:
-                available = set(f.keys())
-                missing = [k for k in wanted if k not in available]
-                if missing:
-                    raise KeyError(f"`{field}` {source!r} lacks {len(missing)} tensors, e.g. {missing[:3]}.")
-                for key in wanted:
-                    shape = tuple(f.get_slice(key).get_shape())
-                    if shape != tuple(own[key].shape):
-                        raise ValueError(
-                            f"`{field}` {source!r}: {key} has shape {shape}, this policy expects "
-                            f"{tuple(own[key].shape)}; the sizes of the two configs differ."
-                        )
-                    with torch.no_grad():
-                        own[key].copy_(f.get_tensor(key))
-            logging.info("Initialised %d tensors (%s) from %s.", len(wanted), ", ".join(prefixes), source)
-        if self.config.preset == "paper" and self.config.pretrained_vlm is None:
-            logging.warning(
-                "Building the paper preset from timm's ViTs and the base LLM: not the paper's starting point "
-                "(OpenVLA-7B for LIBERO, CogACT-Large for Bridge/Fractal). Convert one with "
-                "`python -m lerobot_policy_memoryvla.convert` and pass --policy.pretrained_vlm=<folder>."
-            )
-
     def set_episodes(self, episode_index, first_index, length) -> None:
         """The training dataset's episodes (as in its metadata: episode index, global index of the first
         frame, number of frames), for the frame indices and the loss weights of ``loss_weighting``;
         ``make_policy`` passes them through ``dataset_meta``. Custom training loops call this themselves."""
-        episode_index = torch.as_tensor(episode_index, dtype=torch.long)
-        table = torch.full((int(episode_index.max()) + 1, 2), -1, dtype=torch.long)
-        table[episode_index] = torch.stack(
-            [torch.as_tensor(first_index, dtype=torch.long), torch.as_tensor(length, dtype=torch.long)], 1
-        )
-        device = next(self.parameters()).device
-        self._episodes = table.to(device)
+        self._episodes = episode_table(episode_index, first_index, length).to(next(self.parameters()).device)
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """Our card instead of LeRobot's template (which knows only in-tree policies); see ``hub.model_card``."""
@@ -362,38 +230,28 @@ class MemoryVLAPolicy(PreTrainedPolicy):
 
     # Recurrent state ----------------------------------------------------------------------------------
 
+    @property
+    def rollout(self) -> RolloutState | None:
+        """The running episodes' state (memory bank, call counters, action queue), None after ``reset()``."""
+        return self._rollout
+
     def reset(self, env_ids: list[int] | Tensor | None = None) -> None:
         """Start new episodes: clear memory bank, action queue and timestep counter.
 
         ``env_ids``: rows to reset (the others keep their episodes going); None resets every row and
         forgets the batch size.
         """
-        if env_ids is None or self._memory is None:
-            self._clear_state()
+        if env_ids is None or self._rollout is None:
+            self._rollout = None
             return
-        rows = torch.zeros(self._calls.shape[0], dtype=torch.bool, device=self._calls.device)
+        rows = torch.zeros(self._rollout.batch_size, dtype=torch.bool, device=self._rollout.calls.device)
         rows[torch.as_tensor(env_ids, dtype=torch.long, device=rows.device)] = True
-        self._memory = self._memory.reset_rows(rows)
-        self._calls = torch.where(rows, 0, self._calls)
-        self._queue_pos = torch.where(rows, self.config.n_action_steps, self._queue_pos)
-        if self._ensemble is not None:
-            self._ensemble = self._ensemble.reset_rows(rows)
-
-    def _clear_state(self) -> None:
-        self._memory: MemoryState | None = None
-        self._calls: Tensor | None = None  # [B] model calls since each row's reset
-        self._action_queue: Tensor | None = None  # [B, n_action_steps, A]
-        self._queue_pos: Tensor | None = None  # [B] next queued action; n_action_steps means empty
-        self._ensemble: EnsembleState | None = None
+        self._rollout = self._rollout.reset_rows(rows)
 
     def drop_queued_actions(self) -> None:
         """Forget the queued actions (the next step queries the model) but keep the memory."""
-        if self._queue_pos is not None:
-            self._queue_pos = torch.full_like(self._queue_pos, self.config.n_action_steps)
-
-    @property
-    def memory_state(self) -> MemoryState | None:
-        return self._memory
+        if self._rollout is not None:
+            self._rollout = self._rollout.without_queue()
 
     def episode_state(self, rows: list[int] | Tensor | None = None) -> dict[str, Tensor]:
         """Tensors to resume the running episodes elsewhere: the banks and the call counters, of every row
@@ -401,12 +259,14 @@ class MemoryVLAPolicy(PreTrainedPolicy):
 
         Queued actions are not included: a restored policy starts with a model call.
         """
-        if self._memory is None:
+        if self._rollout is None:
             return {}
-        memory, calls = self._memory, self._calls
-        if rows is not None:
-            index = torch.as_tensor(rows, dtype=torch.long, device=calls.device)
-            memory, calls = memory.select_rows(index), calls.index_select(0, index)
+        index = (
+            None
+            if rows is None
+            else torch.as_tensor(rows, dtype=torch.long, device=self._rollout.calls.device)
+        )
+        memory, calls = self._rollout.rows(index)
         return {**memory.state_dict(), "calls": calls}
 
     def load_episode_state(self, state: dict[str, Tensor]) -> None:
@@ -417,29 +277,25 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         if "calls" not in state:
             raise KeyError(f"Episode state needs 'calls'; got keys {sorted(state)}.")
         state = {k: v.to(device).clone() for k, v in state.items()}
-        self._calls = state.pop("calls")
-        self._memory = MemoryState.from_state_dict(state)
-        self._init_queues(self._calls.shape[0], device)
+        calls = state.pop("calls")
+        self._rollout = self._start(MemoryState.from_state_dict(state), calls)
 
-    def _init_queues(self, batch_size: int, device) -> None:
-        A, n = self.config.action_dim, self.config.n_action_steps
-        self._action_queue = torch.zeros(batch_size, n, A, device=device)
-        self._queue_pos = torch.full((batch_size,), n, dtype=torch.long, device=device)
-        if self.config.action_ensemble:
-            self._ensemble = EnsembleState.empty(
-                batch_size, self.config.ensemble_horizon, self.config.chunk_size, A, device=device
-            )
+    def _start(self, memory: MemoryState, calls: Tensor) -> RolloutState:
+        config = self.config
+        ensemble = (config.ensemble_horizon, config.chunk_size) if config.action_ensemble else None
+        return RolloutState.start(memory, calls, config.n_action_steps, config.action_dim, ensemble)
 
-    def _ensure_state(self, batch_size: int, device) -> None:
-        if self._memory is None:
-            self._memory = self.model.memory.empty_state(batch_size, device=device)
-            self._calls = torch.zeros(batch_size, dtype=torch.long, device=device)
-            self._init_queues(batch_size, device)
-        elif self._calls.shape[0] != batch_size:
+    def _rollout_for(self, batch_size: int, device) -> RolloutState:
+        """The running state, started with empty banks for ``batch_size`` envs after a reset."""
+        if self._rollout is None:
+            calls = torch.zeros(batch_size, dtype=torch.long, device=device)
+            self._rollout = self._start(self.model.memory.empty_state(batch_size, device=device), calls)
+        elif self._rollout.batch_size != batch_size:
             raise ValueError(
-                f"Batch size changed from {self._calls.shape[0]} to {batch_size} without reset(): the memory "
-                "bank holds one row per env. Call policy.reset() before starting a new batch of episodes."
+                f"Batch size changed from {self._rollout.batch_size} to {batch_size} without reset(): the "
+                "memory bank holds one row per env. Call policy.reset() before starting a new batch of episodes."
             )
+        return self._rollout
 
     # Inference ----------------------------------------------------------------------------------------
 
@@ -455,14 +311,14 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         check_camera_image(batch[key], key, ndim)
         return batch[key]
 
-    def _encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        images = batch[self.config.camera_key]
+    def _prompt(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The tokenized prompt [B, S] and its attention mask, which the preprocessor adds."""
         for key in (OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK):
             if key not in batch:
                 raise KeyError(
                     f"Batch has no {key!r}: run the MemoryVLA preprocessor (prompt tokenizer) first."
                 )
-        return self.model.cognition(images, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK])
+        return batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
 
     def _inference_autocast(self, device: torch.device):
         """The config's autocast dtype on a GPU (bf16 for the paper and small presets), as in training;
@@ -473,32 +329,25 @@ class MemoryVLAPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def _model_call(self, batch: dict[str, Tensor], rows: Tensor | None = None, noise: Tensor | None = None):
-        """One model call for all rows, or for the rows ``rows`` only: a memory step and a sampled chunk.
-        The camera has been checked by the caller."""
+        """One model call for all rows, or for the rows ``rows`` only: a memory step and a sampled chunk
+        [B or len(rows), T, A]. The camera has been checked by the caller."""
         images = batch[self.config.camera_key]
-        self._ensure_state(images.shape[0], images.device)
+        rollout = self._rollout_for(images.shape[0], images.device)
+        tokens, mask = self._prompt(batch)
         if rows is not None:
-            keys = (self.config.camera_key, OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK)
-            batch = {k: batch[k].index_select(0, rows) for k in keys}
-        memory = self._memory if rows is None else self._memory.select_rows(rows)
-        calls = self._calls if rows is None else self._calls.index_select(0, rows)
+            images, tokens, mask = (x.index_select(0, rows) for x in (images, tokens, mask))
+        memory, calls = rollout.rows(rows)
         with self._inference_autocast(images.device):
-            p, c = self._encode(batch)
+            p, c = self.model.cognition(images, tokens, mask)  # [B, N_p, d_p], [B, 1, d_c]
             p, c, memory = self.model.memory(memory, p[:, None], c[:, None], calls.float()[:, None])
-            p, c = p[:, 0], c[:, 0]  # [B, N_p, d_p], [B, 1, d_c]; the bank stays fp32
             chunk = self.model.action_expert.sample(
-                p,
-                c,
+                p[:, 0],
+                c[:, 0],
                 num_inference_steps=self.config.num_inference_steps,
                 cfg_scale=self.config.cfg_scale,
                 noise=noise,
-            )  # [B or len(rows), T, A], fp32
-
-        if rows is None:
-            self._memory, self._calls = memory, calls + 1
-        else:
-            self._memory = self._memory.put_rows(rows, memory)
-            self._calls = self._calls.index_copy(0, rows, calls + 1)
+            )  # [B or len(rows), T, A], fp32; the bank stays fp32
+        self._rollout = rollout.called(rows, memory)
         return chunk
 
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -511,110 +360,39 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         images = self._camera(batch, ndim=4)
         if self.config.action_ensemble:
             chunk = self._model_call(batch, noise=kwargs.get("noise"))
-            action, self._ensemble = self._ensemble.step(chunk, self.config.ensemble_alpha)
+            action, ensemble = self._rollout.ensemble.step(chunk, self.config.ensemble_alpha)
+            self._rollout = dataclasses.replace(self._rollout, ensemble=ensemble)
             return action
-        self._ensure_state(images.shape[0], images.device)
         n = self.config.n_action_steps
-        empty = self._queue_pos >= n  # [B]
+        empty = self._rollout_for(images.shape[0], images.device).queue_pos >= n  # [B]
         if empty.any():
             rows = None if empty.all() else empty.nonzero().squeeze(1)
             chunk = self._model_call(batch, rows, noise=kwargs.get("noise"))[:, :n]  # [B', n, A]
-            if rows is None:
-                self._action_queue = chunk.to(self._action_queue.dtype)
-            else:
-                self._action_queue = self._action_queue.index_copy(
-                    0, rows, chunk.to(self._action_queue.dtype)
-                )
-            self._queue_pos = torch.where(empty, 0, self._queue_pos)
-        batch_index = torch.arange(self._queue_pos.shape[0], device=self._queue_pos.device)
-        action = self._action_queue[batch_index, self._queue_pos]  # [B, A]
-        self._queue_pos = self._queue_pos + 1
+            self._rollout = self._rollout.queued(rows, chunk)
+        action, self._rollout = self._rollout.next_action()  # [B, A]
         return action
 
     # Training -----------------------------------------------------------------------------------------
 
-    def _episode_rows(self, batch: dict[str, Tensor]) -> Tensor | None:
-        """[B, 2] (first index, length) of each sample's episode, or None without the dataset's episodes."""
-        if self._episodes is None or "episode_index" not in batch or "index" not in batch:
-            return None
-        episode = batch["episode_index"].reshape(-1).long().to(self._episodes.device)
-        rows = self._episodes[episode.clamp(0, self._episodes.shape[0] - 1)]
-        known = (episode >= 0) & (episode < self._episodes.shape[0]) & (rows[:, 1] > 0)  # [B]
-        if not known.all():
-            bad = int(episode[~known][0])
-            raise KeyError(
-                f"episode_index {bad} is not among the {int((self._episodes[:, 1] > 0).sum())} episodes the policy "
-                "was given (set_episodes / the dataset metadata): the batch comes from another dataset."
-            )
-        return rows
-
-    def _frame_index(self, batch: dict[str, Tensor], episodes: Tensor | None) -> Tensor:
-        """[B] the sample's frame index in its episode: global index minus the episode's first index when
-        the episodes are known, else timestamp x fps (timestamps must then restart at 0 per episode)."""
-        if episodes is not None:
-            return (batch["index"].reshape(-1).to(episodes.device) - episodes[:, 0]).double()
-        if "timestamp" not in batch:
-            raise KeyError(
-                "Training batch has neither 'index' + 'episode_index' (with the dataset's episodes) nor "
-                "'timestamp': the memory timesteps need the frame index."
-            )
-        if self.config.fps is None:
-            raise ValueError("`fps` is unknown: build the policy with dataset_meta or set --policy.fps.")
-        exact = batch["timestamp"].double() * self.config.fps  # [B]
-        frame = torch.round(exact)
-        worst = int((exact - frame).abs().argmax())
-        if abs(float(exact[worst] - frame[worst])) > 0.1:
-            raise ValueError(
-                f"Timestamp {float(batch['timestamp'][worst]):.4f} s x fps {self.config.fps} = "
-                f"{float(exact[worst]):.3f} is not a whole frame: `fps` does not match the dataset's."
-            )
-        return frame
-
-    def _memory_timesteps(self, frame: Tensor) -> Tensor:
-        """[B, F] memory timesteps of the loaded frames (burn-in, then window) of samples at frame ``frame``
-        [B]: the frame index in the episode / memory_stride, the model-call count at inference."""
-        offsets = torch.tensor(self.config.observation_delta_indices, device=frame.device, dtype=frame.dtype)
-        return ((frame[:, None] + offsets) / self.config.memory_stride).float()
-
-    def _loss_weights(self, frame: Tensor, episodes: Tensor | None, valid: Tensor) -> Tensor:
-        """[B, S] weights of the supervised frames (see ``frame_loss_weights``); valid: [B, S]."""
-        if episodes is not None:
-            lengths = episodes[:, 1].to(frame.dtype)
-            mean_length = None
-            if self.config.loss_weighting == "episodes":
-                known = self._episodes[:, 1]
-                mean_length = float(known[known > 0].float().mean())
-            return frame_loss_weights(frame, lengths, self.config.supervised_offsets, mean_length).to(
-                valid.device
-            )
-        if not self._warned_unweighted and valid.shape[1] > 1:
+    def training_windows(self, batch: dict[str, Tensor]) -> TrainingWindows:
+        """The history windows of a training batch (see ``training_window``), augmented in training mode."""
+        windows = training_windows(
+            self.config,
+            batch,
+            self._camera(batch, ndim=None),
+            self._episodes,
+            self._chunk_index,
+            augment=self.training and self.config.augment_images,
+        )
+        if not windows.episodes_known and self.config.memory_window > 1 and not self._warned_unweighted:
             logging.warning(
                 "The policy does not know the dataset's episodes (built without dataset_meta, or the batch "
-                "lacks 'index'/'episode_index'): each window's frames are averaged, which weights an episode's "
-                "first frames up to memory_window times more than its last. Call policy.set_episodes(...)."
+                "lacks 'index'/'episode_index'): each window's frames are averaged, which weights an "
+                "episode's first frames up to memory_window times more than its last. Call "
+                "policy.set_episodes(...)."
             )
             self._warned_unweighted = True
-        return valid.float() / valid.float().sum(1, keepdim=True).clamp(min=1)
-
-    def _encode_frames(
-        self, images: Tensor, valid: Tensor, batch: dict[str, Tensor]
-    ) -> tuple[Tensor, Tensor]:
-        """Working-memory tokens of B x F frames: p [B, F, N_p, d_p], c [B, F, 1, d_c]. Only real frames go
-        through the VLM; padded slots (before the episode start) are neither written to the bank nor
-        supervised, so their tokens are never read: they stay zero."""
-        B, F = valid.shape
-        real = valid.flatten().nonzero().squeeze(1)  # [R] indices into B*F
-        p = images.new_zeros(B * F, self.model.cognition.num_perceptual_tokens, self.config.perceptual_dim)
-        c = images.new_zeros(B * F, 1, self.model.cognition.cognitive_dim)
-        if real.numel():
-            tokens = repeat(batch[OBS_LANGUAGE_TOKENS], "b s -> (b f) s", f=F).index_select(0, real)  # [R, S]
-            mask = repeat(batch[OBS_LANGUAGE_ATTENTION_MASK], "b s -> (b f) s", f=F).index_select(0, real)
-            p_real, c_real = self.model.cognition(
-                images.flatten(0, 1).index_select(0, real), tokens, mask
-            )  # [R, N_p, d_p], [R, 1, d_c]
-            p = p.to(p_real.dtype).index_copy(0, real, p_real)
-            c = c.to(c_real.dtype).index_copy(0, real, c_real)
-        return p.unflatten(0, (B, F)), c.unflatten(0, (B, F))
+        return windows
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean", **noise) -> tuple[Tensor, dict]:
         """Diffusion loss over history windows (see ``MemoryVLA.window_loss``), after the burn-in frames
@@ -622,52 +400,22 @@ class MemoryVLAPolicy(PreTrainedPolicy):
 
         ``reduction="none"`` returns the per-sample loss [B] (LeRobot's sample weighting).
         """
-        key, H, W = self.config.camera_key, self.config.memory_burn_in, self.config.memory_window
-        images = self._camera(batch, ndim=None)  # [B, H+W, 3, H, W] (or [B, 3, H, W] for one frame)
-        if images.ndim == 4:
-            images = images[:, None]
-        if images.ndim != 5:
-            raise ValueError(
-                f"Camera {key!r} must be [B, frames, 3, H, W] in training, got {tuple(images.shape)}."
-            )
-        B, F = images.shape[:2]
-        if F != H + W:
-            raise ValueError(
-                f"{key!r} has {F} frames per sample but the policy loads {H + W} (memory_burn_in {H} + "
-                f"memory_window {W}); build the dataset with the policy's delta indices."
-            )
-        pad_key = f"{key}_is_pad"
-        pad = batch[pad_key].reshape(B, F) if pad_key in batch else torch.zeros(B, F, dtype=torch.bool)
-        valid = ~pad.to(images.device)  # [B, F]
-        if self.training and self.config.augment_images:
-            images = augment_windows(images, self.config.augment_scope)
-        episodes = self._episode_rows(batch)
-        frame = self._frame_index(batch, episodes).to(images.device)  # [B]
-        t = self._memory_timesteps(frame)  # [B, F]
-
+        H = self.config.memory_burn_in
+        windows = self.training_windows(batch)
+        images, valid, t = windows.images, windows.valid, windows.timesteps  # [B, F, ...]
+        tokens, mask = self._prompt(batch)
         state = None
         if H:  # no gradients, no loss: the burn-in only fills the bank
             with torch.no_grad():
-                p_h, c_h = self._encode_frames(images[:, :H], valid[:, :H], batch)
-                state = self.model.memory.empty_state(B, device=p_h.device)
+                p_h, c_h = self.model.encode(images[:, :H], valid[:, :H], tokens, mask)
+                state = self.model.memory.empty_state(valid.shape[0], device=p_h.device)
                 *_, state = self.model.memory(state, p_h, c_h, t[:, :H], valid[:, :H], frames=[])
-        p, c = self._encode_frames(images[:, H:], valid[:, H:], batch)  # [B, W, ...]
-
-        if ACTION not in batch:
-            raise KeyError(f"The training batch has no {ACTION!r}; it has {sorted(batch)}.")
-        actions = batch[ACTION]  # [B, T_loaded, A]
-        check_finite(actions, ACTION, batch)
-        action_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(actions.shape[:2], dtype=torch.bool))
-        if self.config.action_padding == "neutral":  # the preprocessor filled them: supervise every step
-            action_pad = torch.zeros_like(action_pad)
-        chunks = actions[:, self._chunk_index]  # [B, S, T, A]
-        chunk_pad = action_pad.to(actions.device)[:, self._chunk_index]  # [B, S, T]
+        p, c = self.model.encode(images[:, H:], valid[:, H:], tokens, mask)  # [B, W, ...]
         supervised = [self.config.window_offsets.index(o) for o in self.config.supervised_offsets]
         losses = self.model.window_loss(
-            p, c, t[:, H:], valid[:, H:], chunks, chunk_pad, supervised, state=state, **noise
+            p, c, t[:, H:], valid[:, H:], windows.chunks, windows.chunk_pad, supervised, state=state, **noise
         )  # [B, S]
-        weight = self._loss_weights(frame, episodes, valid[:, H:][:, supervised])  # [B, S]
-        per_sample = (losses * weight).sum(1)  # [B]
+        per_sample = (losses * windows.weights).sum(1)  # [B]
         info = {"memory_frames": valid.float().sum(1).mean().item(), "vlm_frames": int(valid.sum())}
         if reduction == "none":
             return per_sample, info

@@ -23,7 +23,7 @@ from torch import Tensor
 from .memory import MemoryBank
 
 STREAMS = ("perceptual", "cognitive")
-STREAM_MODULES = {"perceptual": "per_mem_bank", "cognitive": "cog_mem_bank"}  # the PCMB's attributes
+STREAM_MODULES = {"perceptual": "perceptual_stream", "cognitive": "cognitive_stream"}  # the PCMB's attributes
 
 
 @dataclass(frozen=True)
@@ -116,8 +116,8 @@ class MemoryProbe:
             return
         x, keys, _, mask = args
         weights = module.attention_weights(x, keys, mask)  # [B, H, N, L*n]
-        L = self._pending["before"][name].capacity
-        self._pending["attention"][name].append(rearrange(weights, "b h q (l n) -> b h q l n", l=L))
+        length = self._pending["before"][name].memory_length
+        self._pending["attention"][name].append(rearrange(weights, "b h q (l n) -> b h q l n", l=length))
 
     def _on_result(self, module, args, output) -> None:
         pending, self._pending = self._pending, None

@@ -13,10 +13,8 @@ the tokenizer's source (hub or local directory) again.
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +23,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 import torchvision.transforms.v2.functional as TF
-from lerobot.configs import FeatureType, NormalizationMode, PipelineFeatureType, PolicyFeature
+from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor import (
     ObservationProcessorStep,
@@ -47,9 +45,9 @@ from torch import Tensor
 from torchvision.transforms import InterpolationMode
 from transformers import AutoTokenizer, PreTrainedTokenizerFast
 
+from .checkpoints import load_pretrained, saved_prompt_tokenizer
 from .configuration_memoryvla import AUGMENT_CROP_AREA, MemoryVLAConfig
-from .hub import checkpoint_file
-from .validation import check_camera_image, load_pretrained
+from .validation import check_camera_image
 
 PROMPT_TEMPLATE = "In: What action should the robot take to {}?\nOut: "
 
@@ -407,17 +405,6 @@ def _without_gripper_normalisation(stats: dict, index: int) -> dict:
     return _with_action_stats(stats, q01=q01, q99=q99)
 
 
-# The statistics each normalisation mode reads; a saved (un)normaliser without them passes actions through
-# unchanged, which turns an evaluation into a silent 0%.
-_STATS_OF_MODE = {
-    NormalizationMode.MIN_MAX: ("min", "max"),
-    NormalizationMode.MEAN_STD: ("mean", "std"),
-    NormalizationMode.QUANTILES: ("q01", "q99"),
-    NormalizationMode.QUANTILE10: ("q10", "q90"),
-    NormalizationMode.IDENTITY: (),
-}
-
-
 def required_processor_steps(config: MemoryVLAConfig) -> dict[str, list[str]]:
     """Registry names of the steps each saved pipeline of this config must hold (what the factory builds
     and the policy cannot run correctly without), keyed by pipeline name."""
@@ -433,85 +420,6 @@ def required_processor_steps(config: MemoryVLAConfig) -> dict[str, list[str]]:
         POLICY_PREPROCESSOR_DEFAULT_NAME: [step._registry_name for step in pre],
         POLICY_POSTPROCESSOR_DEFAULT_NAME: [step._registry_name for step in post],
     }
-
-
-def check_saved_processors(
-    config: MemoryVLAConfig, resolve: Callable[[str], Path | None], require_action_stats: bool = True
-) -> None:
-    """Checks the saved pipelines of a checkpoint against ``config`` before anything runs on them.
-
-    ``resolve(filename)`` gives the local path of a checkpoint file, or None when the checkpoint has no
-    such file (a policy saved without processors is not checked). Raises naming the file and the missing
-    step, the camera or image size that disagrees with the config, or (with ``require_action_stats``:
-    not when training replaces the statistics with a dataset's) the action statistics missing from a
-    (un)normaliser's state.
-    """
-    from safetensors import safe_open
-
-    action_stats = _STATS_OF_MODE[config.normalization_mapping["ACTION"]]
-    for name, required in required_processor_steps(config).items():
-        path = resolve(f"{name}.json")
-        if path is None:
-            continue
-        steps = json.loads(Path(path).read_text()).get("steps", [])
-        names = [step.get("registry_name") for step in steps]
-        missing = [step for step in required if step not in names]
-        if missing:
-            raise ValueError(
-                f"{path} lacks the step(s) {missing} that a MemoryVLA {name} needs (it has {names}). "
-                "Restore the file from the training checkpoint, or rebuild it with "
-                "make_memoryvla_pre_post_processors(config, dataset_stats)."
-            )
-        for step in steps:
-            registry, step_config = step.get("registry_name"), step.get("config", {})
-            if registry == MemoryVLAResizeImageStep._registry_name:
-                saved = (step_config.get("image_key"), step_config.get("size"))
-                if saved != (config.camera_key, config.image_size):
-                    raise ValueError(
-                        f"{path}: the image step reads camera {saved[0]!r} at {saved[1]} px, but the policy "
-                        f"config has camera {config.camera_key!r} at {config.image_size} px."
-                    )
-            state_names: set[str] = set()
-            if "state_file" in step:
-                state_path = resolve(step["state_file"])
-                if state_path is not None:
-                    with safe_open(state_path, "pt") as f:
-                        state_names = set(f.keys())
-            if require_action_stats and registry in (
-                NormalizerProcessorStep._registry_name,
-                UnnormalizerProcessorStep._registry_name,
-            ):
-                absent = [
-                    f"{ACTION}.{stat}" for stat in action_stats if f"{ACTION}.{stat}" not in state_names
-                ]
-                if absent:
-                    raise ValueError(
-                        f"{path}: step {registry!r} has no {absent} in its state "
-                        f"({step.get('state_file', 'no state file')}); without them the actions would not "
-                        "be (un)normalised."
-                    )
-            if (
-                registry == MemoryVLAPromptTokenizerStep._registry_name
-                and "tokenizer_json" not in state_names
-            ):
-                raise ValueError(f"{path}: the prompt tokenizer step has no saved tokenizer in its state.")
-
-
-def saved_prompt_tokenizer(checkpoint: str, max_length: int) -> MemoryVLAPromptTokenizerStep:
-    """The prompt tokenizer stored in a MemoryVLA checkpoint's preprocessor (folder or hub id): a
-    converted VLM brings the tokenizer it was trained with."""
-    from safetensors.torch import load_file
-
-    spec_file = checkpoint_file(checkpoint, f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json")
-    steps = json.loads(Path(spec_file).read_text())["steps"] if spec_file else []
-    name = MemoryVLAPromptTokenizerStep._registry_name
-    step = next((s for s in steps if s.get("registry_name") == name and "state_file" in s), None)
-    state_file = checkpoint_file(checkpoint, step["state_file"]) if step else None
-    if state_file is None:
-        raise FileNotFoundError(f"{checkpoint!r} has no saved {name!r} step to take the tokenizer from.")
-    tokenizer = MemoryVLAPromptTokenizerStep(max_length=max_length)
-    tokenizer.load_state_dict(load_file(state_file))
-    return tokenizer
 
 
 def make_memoryvla_pre_post_processors(

@@ -1,6 +1,6 @@
 """Parameter count of every MemoryVLA component, built on the meta device (no memory, no download).
 
-python -m lerobot_policy_memoryvla.summary --preset paper [--json] [--policy.<field>=...]
+python -m lerobot_policy_memoryvla.summary --preset paper [--action-dim 7] [--memory-type none] [--no-perception-attention] [--json]
 """
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ import argparse
 import json
 
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 
-from .configuration_memoryvla import PRESETS, MemoryVLAConfig
+from .configuration_memoryvla import MemoryVLAConfig
 from .modeling_memoryvla import MemoryVLA
+from .presets import PRESETS
 
 
 def build_meta_model(config: MemoryVLAConfig) -> MemoryVLA:
@@ -31,9 +31,9 @@ def component_counts(model: MemoryVLA) -> dict[str, int]:
         "siglip": _count(cognition.vision_backbone.siglip_featurizer),
         "projector": _count(cognition.projector),
         "llm": _count(cognition.llm),
-        "se_compression": _count(cognition.per_compr),
-        "cognitive_memory": _count(model.memory.cog_mem_bank),
-        "perceptual_memory": _count(model.memory.per_mem_bank),
+        "se_compression": _count(cognition.perceptual_compression),
+        "cognitive_memory": _count(model.memory.cognitive_stream),
+        "perceptual_memory": _count(model.memory.perceptual_stream),
         "action_expert": _count(model.action_expert),
     }
     counts["total"] = _count(model)
@@ -43,11 +43,7 @@ def component_counts(model: MemoryVLA) -> dict[str, int]:
 
 
 def summarize(preset: str, action_dim: int = 7, **overrides) -> dict[str, int]:
-    config = MemoryVLAConfig(preset=preset, device="cpu", **overrides)
-    config.input_features = {
-        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, config.image_size, config.image_size))
-    }
-    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (action_dim,))}
+    config = MemoryVLAConfig.for_camera(action_dim=action_dim, preset=preset, device="cpu", **overrides)
     return component_counts(build_meta_model(config))
 
 

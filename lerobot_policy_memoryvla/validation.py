@@ -67,32 +67,3 @@ def check_finite(tensor: Tensor, key: str, batch: dict | None = None) -> None:
         f"{key!r} holds NaN/inf values in {len(rows)} of {tensor.shape[0]} samples ({where}); training "
         "stops rather than learn from them. Fix or drop those frames in the dataset."
     )
-
-
-def load_pretrained(loader, name_or_path: str, what: str, **kwargs):
-    """``loader(name_or_path, **kwargs)`` (a transformers ``from_pretrained``) with an error that says which
-    path was tried and whether the hub could have been asked, instead of a bare "can't connect"."""
-    from pathlib import Path
-
-    from huggingface_hub import constants
-
-    try:
-        return loader(name_or_path, **kwargs)
-    except (OSError, ValueError) as error:  # transformers' errors for a bad id, a miss, an empty folder
-        path = Path(name_or_path).expanduser()
-        if path.is_dir():
-            where = f"the local directory {str(path)!r} holds no loadable {what}"
-        elif path.exists():
-            where = f"{str(path)!r} is a file, not a directory"
-        else:
-            where = f"{name_or_path!r} is not a local directory, so it was taken as a hub id"
-        hub = (
-            "the Hugging Face hub is switched off (HF_HUB_OFFLINE=1)"
-            if constants.HF_HUB_OFFLINE
-            else "the Hugging Face hub was not reachable or has no such repository"
-        )
-        raise OSError(
-            f"Could not load the {what} from {name_or_path!r}: {where}, and {hub}. Point it at a local "
-            f"directory written by `save_pretrained` (or a hub snapshot in the cache). "
-            f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
-        ) from error

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_memoryvla import MemoryVLAConfig, MemoryVLAPolicy, make_memoryvla_pre_post_processors
 
@@ -37,10 +36,9 @@ def make_config(action_dim: int = 7, image_size: int = 64, **overrides) -> Memor
     overrides.setdefault("n_action_steps", 4)
     overrides.setdefault("chunk_size", 8)
     overrides.setdefault("num_inference_steps", 3)
-    config = MemoryVLAConfig(preset="tiny", device="cpu", fps=10.0, **overrides)
-    config.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size))}
-    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (action_dim,))}
-    return config
+    return MemoryVLAConfig.for_camera(
+        IMAGE_KEY, action_dim, image_size, preset="tiny", device="cpu", fps=10.0, **overrides
+    )
 
 
 def make_policy(seed: int = 0, untrained_output: bool = False, **overrides) -> MemoryVLAPolicy:
@@ -51,7 +49,7 @@ def make_policy(seed: int = 0, untrained_output: bool = False, **overrides) -> M
     if not untrained_output:
         net = policy.model.action_expert.net
         zero_init = [net.final_layer.linear] + [
-            b.per_attn.out_proj for b in net.blocks if b.per_attn is not None
+            b.perception_attention.out_proj for b in net.blocks if b.perception_attention is not None
         ]
         with torch.no_grad():
             for layer in zero_init:
@@ -182,8 +180,8 @@ def rollout(policy, frames, seed=0):
     actions, calls = [], 0
     with torch.inference_mode():
         for batch in frames:
-            empty = policy._queue_pos is None or bool(
-                (policy._queue_pos >= policy.config.n_action_steps).all()
+            empty = policy.rollout is None or bool(
+                (policy.rollout.queue_pos >= policy.config.n_action_steps).all()
             )
             noise = noise_for(policy, batch[IMAGE_KEY].shape[0], seed + calls) if empty else None
             calls += int(empty)
@@ -214,9 +212,9 @@ TINY_TRAIN = [
 ]
 
 
-def run(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+def run(*args: str, timeout: int = 600, cwd: Path | None = None) -> subprocess.CompletedProcess:
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
-    result = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
+    result = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd)
     assert result.returncode == 0, (
         f"{' '.join(args)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
     )

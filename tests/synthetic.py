@@ -9,9 +9,9 @@ import timm
 import torch
 from transformers import AutoConfig, LlamaForCausalLM
 
-from lerobot_policy_memoryvla.configuration_memoryvla import PRESETS
 from lerobot_policy_memoryvla.convert import PUBLISHED_KINDS
 from lerobot_policy_memoryvla.convert import main as convert_main
+from lerobot_policy_memoryvla.presets import PRESETS
 
 ROOT = Path(__file__).parents[1]
 # The published key -> shape lists of the authors' checkpoints (facts about those files, kept with the tests).

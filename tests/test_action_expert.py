@@ -3,17 +3,16 @@
 import pytest
 import torch
 
-from lerobot_policy_memoryvla.action_expert import ActionExpert, DiffusionTransformer
+from lerobot_policy_memoryvla import MemoryVLAConfig
+from lerobot_policy_memoryvla.action_expert import ActionExpert, DiffusionSpec, DiffusionTransformer, DiTSpec
 
 A, T, DC, DP, NP = 7, 8, 16, 12, 5
 
 
-def make_expert(**kwargs) -> ActionExpert:
+def make_expert(perception_attention: bool = True, **diffusion) -> ActionExpert:
     torch.manual_seed(0)
-    kwargs.setdefault("hidden_size", 32)
-    kwargs.setdefault("depth", 2)
-    kwargs.setdefault("num_heads", 4)
-    return ActionExpert(A, T, DC, DP, **kwargs)
+    dit = DiTSpec(A, T, DC, DP, 32, 2, 4, 4.0, perception_attention)
+    return ActionExpert(dit, DiffusionSpec.from_config(MemoryVLAConfig(preset="tiny", **diffusion)))
 
 
 def conditions(batch=3, seed=1):
@@ -31,9 +30,7 @@ def randomize_(module: torch.nn.Module) -> None:
 @pytest.mark.parametrize(("perception", "expected"), [(True, 408.8e6), (False, 307.8e6)])
 def test_paper_size_parameter_count(perception, expected):
     with torch.device("meta"):
-        net = DiffusionTransformer(
-            7, 16, 4096, 256, hidden_size=1024, depth=24, num_heads=16, perception_attention=perception
-        )
+        net = DiffusionTransformer(DiTSpec(7, 16, 4096, 256, 1024, 24, 16, 4.0, perception))
     count = sum(p.numel() for p in net.parameters())
     assert abs(count - expected) / expected < 0.005
 
@@ -45,15 +42,15 @@ def test_shapes_and_zero_initialised_output():
     assert eps.shape == (3, T, A)
     assert torch.count_nonzero(eps) == 0  # zero-initialised final layer
     for block in expert.net.blocks:
-        assert torch.count_nonzero(block.per_attn.out_proj.weight) == 0
+        assert torch.count_nonzero(block.perception_attention.out_proj.weight) == 0
 
 
 def test_every_layer_norm_of_the_dit_has_the_authors_eps():
-    """norm1, norm2, the final norm and the perception attention's affine norm3: all eps 1e-6."""
+    """norm1, norm2, the final norm and the perception attention's affine norm_perception: all eps 1e-6."""
     norms = [m for m in make_expert().net.modules() if isinstance(m, torch.nn.LayerNorm)]
     assert len(norms) == 2 * 3 + 1
     assert [m.eps for m in norms] == [1e-6] * len(norms)
-    assert [m.elementwise_affine for m in norms[:3]] == [False, True, False]  # norm1, norm3, norm2
+    assert [m.elementwise_affine for m in norms[:3]] == [False, True, False]  # norm1, norm_perception, norm2
 
 
 def test_perception_attention_reads_the_perceptual_tokens():
@@ -149,7 +146,7 @@ def test_cfg_scale_one_is_the_conditional_branch_alone():
     torch.testing.assert_close(guided_1, x)
     # The unconditional token matters only when guiding.
     with torch.no_grad():
-        expert.net.z_embedder.uncondition.add_(5.0)
+        expert.net.cognition_embedder.uncondition.add_(5.0)
     torch.testing.assert_close(
         expert.sample(p, c, cfg_scale=1.0, noise=noise, num_inference_steps=5), guided_1
     )

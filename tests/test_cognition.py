@@ -12,7 +12,7 @@ from lerobot_policy_memoryvla.cognition import (
     build_featurizer,
     build_llm,
 )
-from lerobot_policy_memoryvla.configuration_memoryvla import PRESETS
+from lerobot_policy_memoryvla.presets import PRESETS
 from lerobot_policy_memoryvla.processor_memoryvla import (
     MemoryVLAPromptTokenizerStep,
     build_byte_level_tokenizer,

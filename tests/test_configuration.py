@@ -11,8 +11,9 @@ from lerobot.configs.policies import PreTrainedConfig
 
 from helpers import BIN, make_config, write_dataset
 from lerobot_policy_memoryvla import MemoryVLAConfig
-from lerobot_policy_memoryvla.configuration_memoryvla import PRESETS, chunk_index_table
+from lerobot_policy_memoryvla.presets import PRESETS
 from lerobot_policy_memoryvla.summary import summarize
+from lerobot_policy_memoryvla.training_window import chunk_index_table
 
 
 def test_defaults_follow_the_paper():
@@ -188,7 +189,7 @@ PAPER_RECIPES = {"libero_spatial": 20_000, "libero_object": 20_000, "libero_goal
 @pytest.mark.slow
 def test_a_libero_recipe_on_a_v2_1_dataset_stops_with_the_conversion_command(tmp_path):
     """IPEC's LIBERO sets are in an older LeRobot format: lerobot-train with our recipe stops before anything
-    runs, naming the conversion README gives (LeRobot's own message, which README relies on)."""
+    runs, naming the conversion docs/reproducing_the_paper.md gives (LeRobot's own message, which it relies on)."""
     write_dataset(tmp_path / "data", "libero", episodes=1, length=4)
     info_file = tmp_path / "data" / "meta" / "info.json"
     info = json.loads(info_file.read_text())
@@ -199,12 +200,13 @@ def test_a_libero_recipe_on_a_v2_1_dataset_stops_with_the_conversion_command(tmp
     assert result.returncode != 0
     command = "convert_dataset_v21_to_v30 --repo-id=IPEC-COMMUNITY/libero_spatial_no_noops_1.0.0_lerobot"
     assert command in result.stderr
-    assert command.split(" --")[0] in (ROOT / "README.md").read_text()
+    assert command.split(" --")[0] in (ROOT / "docs" / "reproducing_the_paper.md").read_text()
 
 
-def test_the_readme_strides_lerobot_libero_by_its_frames_not_its_fps_label():
-    """README's advice for training on lerobot/libero: 8 actions per call are 8 dataset frames."""
-    readme = (ROOT / "README.md").read_text()
+def test_the_docs_stride_lerobot_libero_by_its_frames_not_its_fps_label():
+    """The advice for training on lerobot/libero (docs/reproducing_the_paper.md): 8 actions per call are 8
+    dataset frames."""
+    readme = (ROOT / "docs" / "reproducing_the_paper.md").read_text()
     lines = readme.splitlines()
     advice = next(line for line in lines if "--dataset.repo_id=lerobot/libero" in line and "stride" in line)
     stride = int(re.search(r"--policy\.memory_stride=(\d+)", advice).group(1))

@@ -15,7 +15,6 @@ import pytest
 import timm
 import torch
 import torch.nn.functional as F
-from lerobot.configs import FeatureType, PolicyFeature
 from safetensors.torch import load_file
 from synthetic import (
     CHUNK,
@@ -46,11 +45,9 @@ from lerobot_policy_memoryvla.processor_memoryvla import build_byte_level_tokeni
 
 
 def base_config(preset: str = "paper", **overrides) -> MemoryVLAConfig:
-    config = MemoryVLAConfig(preset=preset, device="cpu", image_key=IMAGE_KEY, gripper_index=6, **overrides)
-    size = config.image_size
-    config.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, size, size))}
-    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
-    return config
+    return MemoryVLAConfig.for_camera(
+        IMAGE_KEY, preset=preset, device="cpu", image_key=IMAGE_KEY, gripper_index=6, **overrides
+    )
 
 
 # The paper's sizes, on the meta device: every key accounted for, both ways ------------------------------
@@ -230,8 +227,8 @@ def test_memoryvla_conversion_reproduces_the_authors_forward(converted_memoryvla
     torch.testing.assert_close(c, c_ref, atol=1e-4, rtol=1e-4)
     # One memory step per stream, on a bank of three entries.
     for stream, prefix, n, d in (
-        (model.memory.per_mem_bank, "per_mem_bank", 16, DP),
-        (model.memory.cog_mem_bank, "cog_mem_bank", 1, DC),
+        (model.memory.perceptual_stream, "per_mem_bank", 16, DP),
+        (model.memory.cognitive_stream, "cog_mem_bank", 1, DC),
     ):
         entries, times, x = torch.randn(3, n, d), torch.tensor([0.0, 2.0, 5.0]), torch.randn(n, d)
         bank = MemoryBank(
@@ -444,7 +441,7 @@ def test_any_unaccounted_key_is_an_error_that_names_it(tmp_path, capsys, damage)
     err = capsys.readouterr().err
     named = {
         "unexpected": "cog_mem_bank.extra_block.weight",
-        "missing": "memory.cog_mem_bank.retrieval_blocks.1.ffn.0.bias",
+        "missing": "memory.cognitive_stream.retrieval_blocks.1.ffn.0.bias",
         "wrong_shape": key,
     }[damage]
     assert "Conversion refused" in err and named in err
@@ -482,7 +479,7 @@ def test_dry_run_does_not_load_the_tensors(tmp_path):
 
 @pytest.mark.slow
 def test_lerobot_eval_and_lerobot_train_run_a_converted_checkpoint(converted_memoryvla, tmp_path):
-    from lerobot_policy_memoryvla.memory_suite.record import record
+    from lerobot_policy_memoryvla.envs import MemorySuiteEnv, record
 
     _, output = converted_memoryvla
     run(
@@ -498,7 +495,7 @@ def test_lerobot_eval_and_lerobot_train_run_a_converted_checkpoint(converted_mem
         f"--output_dir={tmp_path / 'eval'}",
     )
     assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
-    record("ShellGame", 2, tmp_path / "data", repo_id="local/data", progress=False)
+    record(MemorySuiteEnv(task="ShellGame"), 2, tmp_path / "data", repo_id="local/data", progress=False)
     run(
         str(BIN / "lerobot-train"),
         f"--policy.path={output}",

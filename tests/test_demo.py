@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_policy_memoryvla.memory_suite.experiment import Clock, TrainSettings, evaluate, train
-from lerobot_policy_memoryvla.memory_suite.record import record
+from lerobot_policy_memoryvla.envs import MemorySuiteEnv, record
+from lerobot_policy_memoryvla.experiment import Clock, TrainSettings, evaluate, train
 
 ROOT = Path(__file__).parents[1]
 
@@ -16,7 +16,7 @@ ROOT = Path(__file__).parents[1]
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("suite")
-    record("ShellGame", 4, root / "data", repo_id="local/data", progress=False)
+    record(MemorySuiteEnv(task="ShellGame"), 4, root / "data", repo_id="local/data", progress=False)
     settings = TrainSettings(steps=2, batch_size=2, num_workers=0)
     return train(root / "data", root / "train", settings, Clock())
 
@@ -48,7 +48,12 @@ def test_lerobot_eval_on_the_suite_with_vectorised_envs(tiny_checkpoint, tmp_pat
 @pytest.mark.slow
 def test_evaluate_helper_reads_the_overall_metrics(tiny_checkpoint, tmp_path):
     overall = evaluate(
-        tiny_checkpoint, "RememberColor-3", tmp_path / "eval", Clock(), episodes=2, batch_size=2
+        tiny_checkpoint,
+        MemorySuiteEnv(task="RememberColor-3"),
+        tmp_path / "eval",
+        Clock(),
+        episodes=2,
+        batch_size=2,
     )
     assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
 
@@ -93,14 +98,15 @@ def test_outcome_breakdown_script(tiny_checkpoint, tmp_path):
     counts_file = tmp_path / "outcomes.json"
     command = [
         sys.executable,
-        str(ROOT / "benchmarks" / "outcomes.py"),
+        "-m",
+        "benchmarks.memory_suite.outcomes",
         str(tiny_checkpoint),
         "--task=RememberColor-3",
         "--episodes=3",
         "--batch-size=2",  # a last batch of one env
         f"--json={counts_file}",
     ]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert result.returncode == 0, result.stderr[-4000:]
     counts = json.loads(counts_file.read_text())
     outcomes = {k: v for k, v in counts.items() if k not in ("task", "episodes")}

@@ -23,7 +23,7 @@ from helpers import (
 )
 from lerobot_policy_memoryvla import MemoryVLAConfig, MemoryVLAPolicy
 from lerobot_policy_memoryvla.distributed import fsdp_unit_classes, fsdp_units
-from lerobot_policy_memoryvla.memory_suite.record import record
+from lerobot_policy_memoryvla.envs import MemorySuiteEnv, record
 
 ROOT = Path(__file__).resolve().parents[1]
 ACCELERATE = ROOT / "configs" / "accelerate"
@@ -31,7 +31,7 @@ ACCELERATE = ROOT / "configs" / "accelerate"
 
 @pytest.mark.slow
 def test_two_cpu_processes_train_as_one_job_with_identical_weights(tmp_path):
-    record("ShellGame", 3, tmp_path / "data", repo_id="local/data", progress=False)
+    record(MemorySuiteEnv(task="ShellGame"), 3, tmp_path / "data", repo_id="local/data", progress=False)
     output = tmp_path / "train"
     result = run(
         str(BIN / "accelerate"),
@@ -142,11 +142,14 @@ def wrap_classes(name: str) -> list[str]:
 
 
 def meta_policy(preset: str) -> MemoryVLAPolicy:
-    config = MemoryVLAConfig(preset=preset, dino_weights=None, siglip_weights=None, llm_name_or_path=None)
-    from lerobot.configs.types import FeatureType, PolicyFeature
-
-    config.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, 224, 224))}
-    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    config = MemoryVLAConfig.for_camera(
+        IMAGE_KEY,
+        image_size=224,
+        preset=preset,
+        dino_weights=None,
+        siglip_weights=None,
+        llm_name_or_path=None,
+    )
     with torch.device("meta"):
         policy = MemoryVLAPolicy(config, load_pretrained_weights=False)
     assert all(p.is_meta for p in policy.parameters())  # nothing allocated for the 8B parameters

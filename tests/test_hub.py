@@ -17,6 +17,7 @@ from synthetic import STATS, convert_cli, save_run, synthetic_checkpoint
 
 from helpers import make_config, make_policy, noise_for, observation_batch, processors
 from lerobot_policy_memoryvla import MemoryVLAPolicy
+from lerobot_policy_memoryvla.checkpoints import load_starting_points
 
 REPO = "someone/memoryvla-tiny"
 
@@ -89,7 +90,9 @@ def test_push_to_hub_uploads_weights_config_processors_and_our_card(tmp_path, fa
     card = files["README.md"].decode()
     assert card.startswith("---\n") and "library_name: lerobot" in card and "memoryvla" in card
     assert "Perceptual-Cognitive Memory Bank" in card and "shi2026memoryvla" in card  # what it is, citation
-    assert "| bank capacity L | 4 |" in card and "| history window (frames) | 4 |" in card
+    assert (
+        "| memory_length (L, entries per stream) | 4 |" in card and "| history window (frames) | 4 |" in card
+    )
     assert "| consolidation | merge |" in card and "| fusion | gate |" in card
     assert "| starting weights | random initialisation |" in card
     assert "`local/libero_spatial`" in card and "| steps | 123 |" in card
@@ -146,11 +149,11 @@ def test_a_fresh_policy_starts_from_converted_vlm_and_action_expert(converted_co
     torch.manual_seed(1)
     fresh = MemoryVLAPolicy(config, load_pretrained_weights=True).state_dict()
     loaded = [k for k in fresh if k.startswith(("model.cognition.", "model.action_expert."))]
-    assert len(loaded) > 100 and any(k.startswith("model.cognition.per_compr.") for k in loaded)
+    assert len(loaded) > 100 and any(k.startswith("model.cognition.perceptual_compression.") for k in loaded)
     for key in loaded:
         torch.testing.assert_close(fresh[key], source[key], rtol=0, atol=0, msg=key)
     # The memory is part of neither starting point: it keeps this policy's init.
-    key = "model.memory.cog_mem_bank.retrieval_blocks.0.q_proj.weight"
+    key = "model.memory.cognitive_stream.retrieval_blocks.0.q_proj.weight"
     assert not torch.equal(fresh[key], source[key])
     # The tokenizer comes with the VLM.
     pre = processors(config)[0]
@@ -173,7 +176,7 @@ def test_the_paper_preset_without_a_starting_point_says_so(caplog):
     policy = make_policy()
     policy.config.preset = "paper"  # building the real 8B model is out of reach here; the check is the same
     with caplog.at_level(logging.WARNING):
-        policy._load_starting_points()
+        load_starting_points(policy)
     assert "not the paper's starting point" in caplog.text
 
 

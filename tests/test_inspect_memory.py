@@ -11,9 +11,9 @@ import torch
 from PIL import Image
 
 from helpers import episode, make_policy, noise_for, rollout
+from lerobot_policy_memoryvla.envs import MemorySuiteEnv, record
+from lerobot_policy_memoryvla.experiment import Clock, TrainSettings, train
 from lerobot_policy_memoryvla.memory import RetrievalBlock
-from lerobot_policy_memoryvla.memory_suite.experiment import Clock, TrainSettings, train
-from lerobot_policy_memoryvla.memory_suite.record import record
 from lerobot_policy_memoryvla.probe import MemoryProbe, entry_spans
 
 INSPECT = [sys.executable, "-m", "lerobot_policy_memoryvla.inspect_memory"]
@@ -78,7 +78,7 @@ def test_each_call_reads_a_distribution_over_the_banks_entries(consolidation):
 @pytest.fixture(scope="module")
 def suite_checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("inspect")
-    record("ShellGame", 3, root / "data", repo_id="local/data", progress=False)
+    record(MemorySuiteEnv(task="ShellGame"), 3, root / "data", repo_id="local/data", progress=False)
     settings = TrainSettings(steps=2, batch_size=2, num_workers=0, memory_burn_in=1)
     return train(root / "data", root / "train", settings, Clock()), root / "data"
 

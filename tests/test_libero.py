@@ -91,7 +91,7 @@ def test_lerobot_eval_in_libero_sees_one_correctly_oriented_frame_of_the_expecte
 
 
 def test_libero_set_up_is_idempotent():
-    from lerobot_policy_memoryvla.libero_setup import link_assets, write_config
+    from lerobot_policy_memoryvla.envs.libero_setup import link_assets, write_config
 
     assert link_assets() == link_assets() and (link_assets() / "scenes").is_dir()
     config = write_config()

@@ -33,7 +33,7 @@ def rss_mib() -> float:
 def state_shapes(policy) -> dict[str, tuple]:
     """Shapes of every tensor of the recurrent state: banks, counters and the action queue."""
     shapes = {k: tuple(v.shape) for k, v in policy.episode_state().items()}
-    shapes["queue"] = tuple(policy._action_queue.shape)
+    shapes["queue"] = tuple(policy.rollout.queue.shape)
     return shapes
 
 
@@ -51,11 +51,13 @@ def test_a_10000_call_episode_stays_bounded():
         for call in range(1, 10_001):
             policy.select_action(frames[call % len(frames)])
             if call in checkpoints:
-                state = policy.memory_state
+                state = policy.rollout.memory
                 assert state.perceptual.lengths.item() == L and state.cognitive.lengths.item() == L
                 shapes[call], rss[call] = state_shapes(policy), rss_mib()
-    assert policy._calls.item() == 10_000
-    assert policy.memory_state.perceptual.timesteps[0, -1].item() == 9_999  # the newest entry is never merged
+    assert policy.rollout.calls.item() == 10_000
+    assert (
+        policy.rollout.memory.perceptual.timesteps[0, -1].item() == 9_999
+    )  # the newest entry is never merged
     assert all(s == shapes[10] for s in shapes.values()), shapes
     growth = rss[10_000] - rss[1000]
     print(
@@ -78,7 +80,7 @@ def test_100_consecutive_episodes_with_resets():
             if ep % 3 == 0:
                 policy.reset(env_ids=[ep % 2])  # a per-row reset in the middle of the batch
                 policy.select_action(frames[0])
-            lengths = policy.memory_state.perceptual.lengths
+            lengths = policy.rollout.memory.perceptual.lengths
             assert (lengths <= policy.config.memory_length).all()
             first_shapes = first_shapes or state_shapes(policy)
             assert state_shapes(policy) == first_shapes

@@ -5,14 +5,26 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lerobot_policy_memoryvla.memory import MemoryBank, MemoryState, MemoryStream, PerceptualCognitiveMemory
+from lerobot_policy_memoryvla import MemoryVLAConfig
+from lerobot_policy_memoryvla.memory import (
+    MemoryBank,
+    MemorySpec,
+    MemoryState,
+    MemoryStream,
+    PerceptualCognitiveMemory,
+)
 
 D, N = 8, 3
 
 
-def make_stream(capacity=4, **kwargs) -> MemoryStream:
+def spec(**fields) -> MemorySpec:
+    """The stream settings of a tiny config with ``fields`` (the config's defaults otherwise)."""
+    return MemorySpec.from_config(MemoryVLAConfig(preset="tiny", **fields))
+
+
+def make_stream(memory_length=4, **kwargs) -> MemoryStream:
     torch.manual_seed(0)
-    return MemoryStream(D, N, capacity, **kwargs).eval()
+    return MemoryStream(D, N, spec(memory_length=memory_length, **kwargs)).eval()
 
 
 def filled_bank(stream: MemoryStream, entries: torch.Tensor, timesteps) -> MemoryBank:
@@ -35,7 +47,7 @@ def test_stream_output_shapes():
 
 def test_empty_history_fusion_is_identity_and_read_precedes_write():
     for fusion in ("gate", "add"):
-        stream = make_stream(fusion=fusion)
+        stream = make_stream(memory_fusion=fusion)
         x = torch.randn(2, N, D)
         fused, bank = stream(stream.empty_bank(2), x, torch.zeros(2), torch.ones(2, dtype=torch.bool))
         assert torch.equal(fused, x)  # the frame never attends to itself
@@ -46,7 +58,7 @@ def test_empty_history_fusion_is_identity_and_read_precedes_write():
 
 
 def test_merge_consolidation_merges_most_similar_adjacent_pair_keeping_earlier_timestep():
-    stream = make_stream(capacity=4, consolidation="merge")
+    stream = make_stream(memory_length=4, memory_consolidation="merge")
     basis = torch.eye(D)
     # Entries e0..e3 are orthogonal except e1 ~ e2 (nearly parallel): that pair must be merged.
     entries = torch.stack([basis[0], basis[1], basis[1] + 0.1 * basis[5], basis[3]])[:, None].repeat(1, N, 1)
@@ -61,7 +73,7 @@ def test_merge_consolidation_merges_most_similar_adjacent_pair_keeping_earlier_t
 
 
 def test_merge_uses_the_newest_pair_when_it_is_the_most_similar():
-    stream = make_stream(capacity=3, consolidation="merge")
+    stream = make_stream(memory_length=3, memory_consolidation="merge")
     basis = torch.eye(D)
     entries = torch.stack([basis[0], basis[1], basis[2]])[:, None].repeat(1, N, 1)
     bank = filled_bank(stream, entries, [0, 1, 2])
@@ -72,7 +84,7 @@ def test_merge_uses_the_newest_pair_when_it_is_the_most_similar():
 
 
 def test_fifo_keeps_the_last_L_entries():
-    stream = make_stream(capacity=3, consolidation="fifo")
+    stream = make_stream(memory_length=3, memory_consolidation="fifo")
     entries = torch.randn(7, N, D)
     bank = filled_bank(stream, entries, range(7))
     torch.testing.assert_close(bank.entries[0], entries[-3:])
@@ -86,7 +98,7 @@ def test_fifo_keeps_the_last_L_entries():
     consolidation=st.sampled_from(["merge", "fifo"]),
 )
 def test_bank_never_exceeds_capacity_and_keeps_time_order(capacity, writes, consolidation):
-    stream = make_stream(capacity=capacity, consolidation=consolidation)
+    stream = make_stream(memory_length=capacity, memory_consolidation=consolidation)
     bank = stream.empty_bank(3)
     written = torch.zeros(3, dtype=torch.long)
     for step, mask in enumerate(writes):
@@ -108,7 +120,7 @@ def test_write_mask_leaves_rows_untouched():
 
 
 def test_empty_slots_are_masked_out():
-    stream = make_stream(capacity=4)
+    stream = make_stream(memory_length=4)
     bank = filled_bank(stream, torch.randn(2, N, D), [0, 1])
     x = torch.randn(1, N, D)
     retrieved = stream.retrieve(bank, x)
@@ -121,7 +133,7 @@ def test_empty_slots_are_masked_out():
 
 
 def test_rows_are_independent():
-    stream = make_stream(capacity=4)
+    stream = make_stream(memory_length=4)
     torch.manual_seed(1)
     history = torch.randn(3, 2, N, D)
     bank = stream.empty_bank(2)
@@ -151,24 +163,24 @@ def test_timestep_encoding_changes_retrieval_only_when_enabled():
     x = torch.randn(1, N, D)
     entries = torch.randn(2, N, D)
     for enabled in (True, False):
-        stream = make_stream(timestep_encoding=enabled)
+        stream = make_stream(memory_timestep_encoding=enabled)
         early = stream.retrieve(filled_bank(stream, entries, [0, 1]), x)
         late = stream.retrieve(filled_bank(stream, entries, [10, 30]), x)
         assert torch.allclose(early, late) != enabled
-    assert make_stream(timestep_encoding=False).timestep_encoder is None
+    assert make_stream(memory_timestep_encoding=False).timestep_encoder is None
 
 
 def test_gate_starts_near_half_and_add_fusion_averages():
-    stream = make_stream(fusion="gate")
+    stream = make_stream(memory_fusion="gate")
     x, h = torch.randn(2, N, D), torch.randn(2, N, D)
-    g = torch.sigmoid(stream.gate_fusion_blocks.proj(torch.cat([x, h], -1)))
+    g = torch.sigmoid(stream.gate.proj(torch.cat([x, h], -1)))
     assert torch.allclose(g, torch.full_like(g, 0.5), atol=0.02)
-    add = make_stream(fusion="add")
+    add = make_stream(memory_fusion="add")
     torch.testing.assert_close(add.fuse(x, h, torch.ones(2, dtype=torch.bool)), (x + h) / 2)
 
 
 def test_fused_write_stores_fused_tokens():
-    raw, fused_writer = make_stream(write="raw"), make_stream(write="fused")
+    raw, fused_writer = make_stream(memory_write="raw"), make_stream(memory_write="fused")
     entries = torch.randn(1, N, D)
     x = torch.randn(1, N, D)
     for stream, stores_fused in ((raw, False), (fused_writer, True)):
@@ -179,8 +191,8 @@ def test_fused_write_stores_fused_tokens():
 
 def test_multi_head_retrieval_runs_and_differs_from_single_head():
     x, entries = torch.randn(1, N, D), torch.randn(2, N, D)
-    single = make_stream(num_heads=1)
-    multi = make_stream(num_heads=2)
+    single = make_stream(memory_num_heads=1)
+    multi = make_stream(memory_num_heads=2)
     multi.load_state_dict(single.state_dict())
     out1 = single.retrieve(filled_bank(single, entries, [0, 1]), x)
     out2 = multi.retrieve(filled_bank(multi, entries, [0, 1]), x)
@@ -201,9 +213,8 @@ def test_a_later_frames_loss_reaches_an_earlier_frames_tokens_only_with_entry_gr
 ):
     """Through the scan (merging, capacity 2 < 3 frames) and through the windows read at once."""
     torch.manual_seed(0)
-    memory = PerceptualCognitiveMemory(
-        D, N, 2 * D, capacity=4 if parallel else 2, entry_gradient=entry_gradient
-    )
+    settings = spec(memory_length=4 if parallel else 2, memory_entry_gradient=entry_gradient)
+    memory = PerceptualCognitiveMemory(D, N, 2 * D, "both", settings)
     p = torch.randn(1, 3, N, D, requires_grad=True)
     c = torch.randn(1, 3, 1, 2 * D, requires_grad=True)
     t, valid = torch.arange(3.0)[None], torch.ones(1, 3, dtype=torch.bool)
@@ -219,7 +230,7 @@ def test_a_later_frames_loss_reaches_an_earlier_frames_tokens_only_with_entry_gr
 @pytest.mark.parametrize("memory_type", ["both", "cognitive", "perceptual", "none"])
 def test_memory_types(memory_type):
     torch.manual_seed(0)
-    memory = PerceptualCognitiveMemory(D, N, 16, memory_type=memory_type, capacity=4).eval()
+    memory = PerceptualCognitiveMemory(D, N, 16, memory_type, spec(memory_length=4)).eval()
     state = memory.empty_state(2)
     p, c = torch.randn(2, N, D), torch.randn(2, 1, 16)
     for t in range(3):
@@ -229,12 +240,12 @@ def test_memory_types(memory_type):
     p_out, c_out, _ = memory.step(state, p, c, torch.full((2,), 3.0))
     assert torch.equal(p_out, p) == (memory_type in ("cognitive", "none"))
     assert torch.equal(c_out, c) == (memory_type in ("perceptual", "none"))
-    assert (memory.per_mem_bank is None) == (memory_type in ("cognitive", "none"))
-    assert (memory.cog_mem_bank is None) == (memory_type in ("perceptual", "none"))
+    assert (memory.perceptual_stream is None) == (memory_type in ("cognitive", "none"))
+    assert (memory.cognitive_stream is None) == (memory_type in ("perceptual", "none"))
 
 
 def test_state_reset_detach_device_and_round_trip():
-    memory = PerceptualCognitiveMemory(D, N, 16, capacity=4).eval()
+    memory = PerceptualCognitiveMemory(D, N, 16, "both", spec(memory_length=4)).eval()
     state = memory.empty_state(3)
     for t in range(2):
         _, _, state = memory.step(
@@ -266,7 +277,8 @@ def test_state_reset_detach_device_and_round_trip():
 ])  # fmt: skip
 def test_windows_read_at_once_exactly_as_the_scan_would(window, capacity, write, parallel):
     torch.manual_seed(0)
-    memory = PerceptualCognitiveMemory(D, N, 2 * D, capacity=capacity, write=write).eval()
+    settings = spec(memory_length=capacity, memory_write=write)
+    memory = PerceptualCognitiveMemory(D, N, 2 * D, "both", settings).eval()
     B = 3
     p, c = torch.randn(B, window, N, D), torch.randn(B, window, 1, 2 * D)
     t = torch.arange(window, dtype=torch.float32).repeat(B, 1) + torch.tensor([[0.0], [3.0], [7.0]])

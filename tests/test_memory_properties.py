@@ -6,7 +6,8 @@ import torch.nn.functional as F
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from lerobot_policy_memoryvla.memory import MemoryStream
+from lerobot_policy_memoryvla import MemoryVLAConfig
+from lerobot_policy_memoryvla.memory import MemorySpec, MemoryStream
 
 B, N, D = 3, 2, 4
 
@@ -57,7 +58,13 @@ class ReferenceRow:
 )
 def test_bank_matches_a_per_row_reference(capacity, consolidation, ops, seed):
     torch.manual_seed(0)
-    stream = MemoryStream(D, N, capacity, consolidation=consolidation)
+    stream = MemoryStream(
+        D,
+        N,
+        MemorySpec.from_config(
+            MemoryVLAConfig(preset="tiny", memory_length=capacity, memory_consolidation=consolidation)
+        ),
+    )
     generator = torch.Generator().manual_seed(seed)
     bank = stream.empty_bank(B)
     reference = [ReferenceRow(capacity, consolidation) for _ in range(B)]
@@ -96,7 +103,13 @@ def test_bank_matches_a_per_row_reference(capacity, consolidation, ops, seed):
 @settings(max_examples=40, deadline=None)
 @given(capacity=st.integers(1, 6), writes=st.integers(1, 20), seed=st.integers(0, 2**16))
 def test_fifo_keeps_exactly_the_last_L(capacity, writes, seed):
-    stream = MemoryStream(D, N, capacity, consolidation="fifo")
+    stream = MemoryStream(
+        D,
+        N,
+        MemorySpec.from_config(
+            MemoryVLAConfig(preset="tiny", memory_length=capacity, memory_consolidation="fifo")
+        ),
+    )
     generator = torch.Generator().manual_seed(seed)
     entries = torch.randn(writes, 1, N, D, generator=generator)
     bank = stream.empty_bank(1)

@@ -7,9 +7,9 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env
 
-from lerobot_policy_memoryvla.memory_suite import TASKS, MemorySuiteEnv, make_memory_env
-from lerobot_policy_memoryvla.memory_suite.record import record
-from lerobot_policy_memoryvla.memory_suite.tasks import SuiteSettings
+from lerobot_policy_memoryvla.envs import MemorySuiteEnv, record
+from lerobot_policy_memoryvla.envs.memory_suite import TASKS, make_memory_env
+from lerobot_policy_memoryvla.envs.memory_suite.tasks import SuiteSettings
 
 
 def play(env, seed: int, blind: bool = False) -> tuple[bool, list[np.ndarray]]:
@@ -151,8 +151,8 @@ def test_env_config_makes_vector_envs_with_task_descriptions():
 
 
 def test_recorder_writes_a_loadable_deterministic_dataset(tmp_path):
-    a = record("ShellGame", 3, tmp_path / "a", seed=5, settings=SuiteSettings(image_size=48), progress=False)
-    b = record("ShellGame", 3, tmp_path / "b", seed=5, settings=SuiteSettings(image_size=48), progress=False)
+    a, _ = record(MemorySuiteEnv(task="ShellGame", image_size=48), 3, tmp_path / "a", seed=5, progress=False)
+    b, _ = record(MemorySuiteEnv(task="ShellGame", image_size=48), 3, tmp_path / "b", seed=5, progress=False)
     assert a.meta.total_episodes == 3 and a.meta.fps == 10
     dataset = LeRobotDataset(
         a.repo_id,
@@ -169,8 +169,22 @@ def test_recorder_writes_a_loadable_deterministic_dataset(tmp_path):
         assert np.array_equal(plain_a[i]["action"].numpy(), reloaded_b[i]["action"].numpy())
 
 
+def test_the_recorder_stores_each_episode_s_own_instruction(tmp_path):
+    """PushButtons draws its instruction (which buttons, in which order) at every reset."""
+    env = MemorySuiteEnv(task="PushButtons", image_size=48)
+    dataset, tried = record(env, 3, tmp_path / "data", progress=False)
+    sim = env.make_env("PushButtons")
+    expected = [(sim.reset(seed=s), sim.unwrapped.task_description())[1] for s in range(tried)]
+    recorded = LeRobotDataset(dataset.repo_id, root=tmp_path / "data")
+    starts = recorded.meta.episodes["dataset_from_index"]
+    assert tried == 3  # the expert succeeded on seeds 0-2, so episode k is seed k
+    assert [recorded[int(i)]["task"] for i in starts] == expected
+    assert len(set(expected)) > 1
+
+
 def test_wilson_interval_and_the_chunk_leak_check():
-    from lerobot_policy_memoryvla.memory_suite.experiment import check_no_chunk_leak, wilson_interval
+    from lerobot_policy_memoryvla.envs.memory_suite import check_no_chunk_leak
+    from lerobot_policy_memoryvla.experiment import wilson_interval
 
     low, high = wilson_interval(50, 100)
     assert abs(low - 40.4) < 0.1 and abs(high - 59.6) < 0.1  # the textbook 95% interval of 50/100

@@ -13,9 +13,9 @@ from lerobot.envs.factory import make_env_config
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from helpers import BIN, TINY_TRAIN, checkpoint, run
-from lerobot_policy_memoryvla.mikasa import MikasaEnv, make_mikasa_env
-from lerobot_policy_memoryvla.mikasa.record import record
-from lerobot_policy_memoryvla.mikasa.tasks import (
+from lerobot_policy_memoryvla.envs import MikasaEnv, record
+from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
+from lerobot_policy_memoryvla.envs.mikasa.tasks import (
     CUE_STEPS,
     EMPTY_STEPS,
     HIDDEN_Z,
@@ -139,7 +139,7 @@ def test_touching_another_cube_is_a_wrong_cube_failure(env):
 
 
 def test_the_recorder_writes_the_official_conversion_keys_and_counts_the_tries(tmp_path):
-    dataset, tried = record(TASK, 2, tmp_path / "data", repo_id="local/rc3", progress=False)
+    dataset, tried = record(MikasaEnv(task=TASK), 2, tmp_path / "data", repo_id="local/rc3", progress=False)
     assert dataset.meta.total_episodes == 2 and tried == 2  # the expert does not fail on seeds 0 and 1
     assert {TOP, OBS_STATE, ACTION} <= set(dataset.meta.features)
     assert dataset.meta.fps == 20
@@ -181,7 +181,7 @@ def test_create_envs_gives_a_vector_env_with_the_wrist_camera_when_asked():
 
 @pytest.mark.slow
 def test_record_train_and_lerobot_eval_end_to_end(tmp_path):
-    record(TASK, 2, tmp_path / "data", repo_id="local/rc3", progress=False)
+    record(MikasaEnv(task=TASK), 2, tmp_path / "data", repo_id="local/rc3", progress=False)
     run(
         str(BIN / "lerobot-train"),
         *TINY_TRAIN,

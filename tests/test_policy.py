@@ -20,6 +20,12 @@ from helpers import (
     window_noise,
 )
 from lerobot_policy_memoryvla import MemoryVLAPolicy
+from lerobot_policy_memoryvla.training_window import (
+    episode_rows,
+    episode_table,
+    frame_index,
+    memory_timesteps,
+)
 
 
 def test_policy_is_found_by_lerobot():
@@ -32,17 +38,17 @@ def test_select_action_queues_a_chunk_per_model_call():
     actions = rollout(policy, frames)
     assert actions.shape == (2, 7, 7)
     # T=7 steps with k=3 -> ceil(7/3) = 3 model calls, hence 3 bank entries.
-    assert policy._calls.tolist() == [3, 3]
-    assert policy.memory_state.perceptual.lengths.tolist() == [3, 3]
-    assert policy.memory_state.cognitive.lengths.tolist() == [3, 3]
-    assert policy.memory_state.perceptual.timesteps[0, :3].tolist() == [0.0, 1.0, 2.0]
+    assert policy.rollout.calls.tolist() == [3, 3]
+    assert policy.rollout.memory.perceptual.lengths.tolist() == [3, 3]
+    assert policy.rollout.memory.cognitive.lengths.tolist() == [3, 3]
+    assert policy.rollout.memory.perceptual.timesteps[0, :3].tolist() == [0.0, 1.0, 2.0]
 
 
 @pytest.mark.parametrize(("steps", "k"), [(10, 4), (12, 4), (5, 1)])
 def test_entries_written_equal_ceil_steps_over_k(steps, k):
     policy = make_policy(n_action_steps=k, chunk_size=8, memory_length=32).eval()
     rollout(policy, episode(policy, steps, batch_size=1))
-    assert policy.memory_state.perceptual.lengths.item() == math.ceil(steps / k)
+    assert policy.rollout.memory.perceptual.lengths.item() == math.ceil(steps / k)
 
 
 def test_bank_never_exceeds_capacity_over_1000_steps():
@@ -55,8 +61,8 @@ def test_bank_never_exceeds_capacity_over_1000_steps():
     with torch.inference_mode():
         for _ in range(1000):
             policy.select_action(frame)
-            assert policy.memory_state.perceptual.lengths.item() <= 4
-    assert policy._calls.item() == 125 and policy.memory_state.cognitive.lengths.item() == 4
+            assert policy.rollout.memory.perceptual.lengths.item() <= 4
+    assert policy.rollout.calls.item() == 125 and policy.rollout.memory.cognitive.lengths.item() == 4
 
 
 def test_actions_depend_on_history_through_memory():
@@ -75,7 +81,7 @@ def test_no_memory_baseline_ignores_history():
     policy.reset()
     b = rollout(policy, episode(policy, 3, seed=50) + final, seed=0)[:, -1]
     torch.testing.assert_close(a, b)
-    assert policy.memory_state.perceptual is None and policy.memory_state.cognitive is None
+    assert policy.rollout.memory.perceptual is None and policy.rollout.memory.cognitive is None
 
 
 def test_reset_acts_like_a_fresh_policy(tmp_path):
@@ -103,7 +109,7 @@ def test_rows_of_a_batch_are_independent():
         actions, calls = [], 0
         with torch.inference_mode():
             for batch in alone:
-                empty = policy._queue_pos is None or bool((policy._queue_pos >= 2).all())
+                empty = policy.rollout is None or bool((policy.rollout.queue_pos >= 2).all())
                 noise = noise_for(policy, 2, calls)[row : row + 1] if empty else None
                 calls += int(empty)
                 actions.append(policy.select_action(batch, noise=noise))
@@ -117,11 +123,11 @@ def test_reset_of_chosen_rows():
         for f in frames[:3]:
             policy.select_action(f)
         policy.reset(env_ids=[1])
-        assert policy._calls.tolist() == [2, 0]
-        assert policy.memory_state.perceptual.lengths.tolist() == [2, 0]
+        assert policy.rollout.calls.tolist() == [2, 0]
+        assert policy.rollout.memory.perceptual.lengths.tolist() == [2, 0]
         policy.select_action(frames[3])  # row 0 continues its queue, row 1 calls the model
-    assert policy._calls.tolist() == [2, 1]
-    assert policy.memory_state.cognitive.lengths.tolist() == [2, 1]
+    assert policy.rollout.calls.tolist() == [2, 1]
+    assert policy.rollout.memory.cognitive.lengths.tolist() == [2, 1]
 
 
 def test_batch_size_change_without_reset_is_an_error():
@@ -139,7 +145,10 @@ def test_drop_queued_actions_keeps_memory():
     rollout(policy, frames)
     policy.drop_queued_actions()
     rollout(policy, frames[:1])
-    assert policy._calls.tolist() == [2, 2] and policy.memory_state.perceptual.lengths.tolist() == [2, 2]
+    assert policy.rollout.calls.tolist() == [2, 2] and policy.rollout.memory.perceptual.lengths.tolist() == [
+        2,
+        2,
+    ]
 
 
 def test_predict_action_chunk_uses_the_same_memory():
@@ -149,7 +158,7 @@ def test_predict_action_chunk_uses_the_same_memory():
         chunk = policy.predict_action_chunk(frame)
         policy.predict_action_chunk(frame)
     assert chunk.shape == (2, policy.config.chunk_size, 7)
-    assert policy.memory_state.perceptual.lengths.tolist() == [2, 2]
+    assert policy.rollout.memory.perceptual.lengths.tolist() == [2, 2]
 
 
 def test_episode_state_resumes_elsewhere():
@@ -186,7 +195,7 @@ def test_action_ensemble_queries_every_step():
         for t, f in enumerate(frames):
             noise = noise_for(policy, 2, t)
             action = policy.select_action(f, noise=noise)
-            assert policy._calls.tolist() == [t + 1, t + 1]
+            assert policy.rollout.calls.tolist() == [t + 1, t + 1]
     chunk_policy = make_policy(n_action_steps=1).eval()
     first = rollout(chunk_policy, frames[:1])[:, 0]
     ensemble = make_policy(action_ensemble=True, ensemble_horizon=2).eval()
@@ -196,7 +205,7 @@ def test_action_ensemble_queries_every_step():
 
 
 def test_ensemble_weights_follow_cosine_similarity():
-    from lerobot_policy_memoryvla.ensemble import EnsembleState
+    from lerobot_policy_memoryvla.rollout import EnsembleState
 
     state = EnsembleState.empty(1, 2, 3, 2)
     old = torch.tensor([[[9.0, 9.0], [1.0, 0.0], [0.0, 0.0]]])  # proposes [1, 0] for the next step
@@ -217,7 +226,12 @@ def test_training_loss_and_gradients():
     per_sample, _ = policy.forward(batch, reduction="none")
     assert per_sample.shape == (3,)
     loss.backward()
-    for name in ("cognition.llm", "cognition.vision_backbone", "memory.per_mem_bank", "memory.cog_mem_bank"):
+    for name in (
+        "cognition.llm",
+        "cognition.vision_backbone",
+        "memory.perceptual_stream",
+        "memory.cognitive_stream",
+    ):
         module = policy.model.get_submodule(name)
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), name
 
@@ -232,10 +246,8 @@ def test_window_loss_equals_sequential_single_frame_steps():
     mask = batch["observation.language.attention_mask"].repeat_interleave(W, 0)
     p, c = model.cognition(images.flatten(0, 1), tokens, mask)
     p, c = p.unflatten(0, (B, W)), c.unflatten(0, (B, W))
-    t = policy._memory_timesteps(policy._frame_index(batch, None))
-    valid = ~batch[f"{IMAGE_KEY}_is_pad"]
-    chunks = batch["action"][:, policy._chunk_index]
-    pad = batch["action_is_pad"][:, policy._chunk_index]
+    windows = policy.training_windows(batch)
+    t, valid, chunks, pad = windows.timesteps, windows.valid, windows.chunks, windows.chunk_pad
     draws = window_noise(policy, B, W)
     window = model.window_loss(p, c, t, valid, chunks, pad, list(range(W)), **draws)  # [B, W]
     # The same frames as W successive memory steps, each followed by the loss of its chunk.
@@ -274,27 +286,26 @@ def test_padded_slots_never_reach_the_vlm():
     loss, info = policy.forward(batch)
     assert seen == [4 + 2 + 2] and info["vlm_frames"] == 8  # of 12 slots
     loss.backward()  # gradients flow through the scattered tokens
-    assert policy.model.cognition.per_compr.reduce.weight.grad.abs().sum() > 0
+    assert policy.model.cognition.perceptual_compression.reduce.weight.grad.abs().sum() > 0
 
 
 def test_window_timesteps_use_the_absolute_episode_position():
-    policy = make_policy(memory_window=3, n_action_steps=2)  # stride 2, fps 10
+    config = make_config(memory_window=3, n_action_steps=2)  # stride 2, fps 10
     expected = torch.tensor([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]])  # frames 4 and 10
-    from_time = policy._frame_index({"timestamp": torch.tensor([0.4, 1.0])}, None)
-    torch.testing.assert_close(policy._memory_timesteps(from_time), expected)
+    from_time = frame_index({"timestamp": torch.tensor([0.4, 1.0])}, None, config.fps)
+    torch.testing.assert_close(memory_timesteps(from_time, config), expected)
     # With the dataset's episodes the frame index is the global index minus the episode's first one,
     # whatever the timestamps say (some datasets do not restart them per episode).
-    policy.set_episodes([0, 1], [0, 30], [30, 20])
+    episodes = episode_table([0, 1], [0, 30], [30, 20])
     batch = {
         "index": torch.tensor([4, 40]),
         "episode_index": torch.tensor([0, 1]),
         "timestamp": torch.tensor([9.9, 9.9]),
     }
-    torch.testing.assert_close(
-        policy._memory_timesteps(policy._frame_index(batch, policy._episode_rows(batch))), expected
-    )
+    rows = episode_rows(episodes, batch)
+    torch.testing.assert_close(memory_timesteps(frame_index(batch, rows, config.fps), config), expected)
     with pytest.raises(KeyError, match="episode_index 7"):
-        policy._episode_rows({"index": torch.tensor([4]), "episode_index": torch.tensor([7])})
+        episode_rows(episodes, {"index": torch.tensor([4]), "episode_index": torch.tensor([7])})
 
 
 def test_wrong_window_length_is_reported():
@@ -305,7 +316,7 @@ def test_wrong_window_length_is_reported():
 
 
 def test_augmentation_is_shared_by_the_frames_of_a_window():
-    from lerobot_policy_memoryvla.modeling_memoryvla import augment_windows
+    from lerobot_policy_memoryvla.training_window import augment_windows
 
     frame = torch.rand(3, 32, 32)
     windows = torch.stack([frame, frame, frame])[None].repeat(2, 1, 1, 1, 1)  # [2, 3, 3, 32, 32]

@@ -5,7 +5,6 @@ import json
 
 import pytest
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 from pretrained_lm import RegistryUnreachable, smollm2_folder
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
@@ -40,9 +39,9 @@ def test_the_folder_holds_the_pretrained_model_and_its_tokenizer(smollm2):
 
 
 def pretrained_policy(folder) -> MemoryVLAPolicy:
-    config = MemoryVLAConfig(preset="tiny", device="cpu", llm_name_or_path=str(folder), memory_burn_in=0)
-    config.input_features = {IMAGE_KEY: PolicyFeature(FeatureType.VISUAL, (3, 64, 64))}
-    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    config = MemoryVLAConfig.for_camera(
+        IMAGE_KEY, preset="tiny", device="cpu", llm_name_or_path=str(folder), memory_burn_in=0
+    )
     torch.manual_seed(0)
     return MemoryVLAPolicy(config).eval()
 
@@ -89,9 +88,9 @@ def test_the_cognitive_token_is_the_pretrained_lms_state_at_eos(smollm2):
 
 @pytest.mark.slow
 def test_lerobot_trains_and_evaluates_with_the_pretrained_lm(smollm2, tmp_path):
-    from lerobot_policy_memoryvla.memory_suite.record import record
+    from lerobot_policy_memoryvla.envs import MemorySuiteEnv, record
 
-    record("ShellGame", 2, tmp_path / "data", repo_id="local/data", progress=False)
+    record(MemorySuiteEnv(task="ShellGame"), 2, tmp_path / "data", repo_id="local/data", progress=False)
     run(
         str(BIN / "lerobot-train"),
         *TINY_TRAIN,

@@ -49,7 +49,7 @@ def test_autocast_keeps_the_bank_and_the_sampler_in_fp32():
     policy.reset()
     with torch.autocast("cpu", dtype=torch.bfloat16):
         actions = rollout(policy, frames)
-        assert policy.memory_state.perceptual.entries.dtype == torch.float32
+        assert policy.rollout.memory.perceptual.entries.dtype == torch.float32
         chunk = policy.predict_action_chunk(frames[0])
     assert actions.dtype == chunk.dtype == torch.float32
     torch.testing.assert_close(actions, reference, atol=0.1, rtol=0.1)  # bf16 DiT, same sampler

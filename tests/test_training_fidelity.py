@@ -17,7 +17,7 @@ from helpers import (
     training_batch,
     window_noise,
 )
-from lerobot_policy_memoryvla.modeling_memoryvla import augment_windows, frame_loss_weights
+from lerobot_policy_memoryvla.training_window import augment_windows, frame_loss_weights
 
 
 def total_weights(length: int, offsets: list[int], mean_length: float | None = None) -> np.ndarray:
@@ -60,6 +60,10 @@ def test_last_frame_loss_needs_no_weights():
     assert torch.equal(weights, torch.ones(50, 1))
 
 
+def prompt(batch):
+    return batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+
+
 def with_episodes(policy, batch, frames, lengths):
     """Puts samples at frames ``frames`` of episodes of ``lengths`` frames (one episode per row)."""
     B = len(frames)
@@ -77,13 +81,11 @@ def test_forward_weights_each_supervised_frame_by_its_window_count():
     batch = with_episodes(policy, batch, frames=[12, 30], lengths=[40, 33])
     draws = window_noise(policy, B, W)
     loss, _ = policy.forward(batch, **draws)
-    frame = policy._frame_index(batch, policy._episode_rows(batch))
-    p, c = policy._encode_frames(batch[IMAGE_KEY], torch.ones(B, W, dtype=torch.bool), batch)
-    t = policy._memory_timesteps(frame)
-    chunks = batch["action"][:, policy._chunk_index]
-    pad = batch["action_is_pad"][:, policy._chunk_index]
+    windows = policy.training_windows(batch)
+    valid = torch.ones(B, W, dtype=torch.bool)
+    p, c = policy.model.encode(batch[IMAGE_KEY], valid, *prompt(batch))
     per_frame = policy.model.window_loss(
-        p, c, t, torch.ones(B, W, dtype=torch.bool), chunks, pad, [0, 1, 2, 3], **draws
+        p, c, windows.timesteps, valid, windows.chunks, windows.chunk_pad, [0, 1, 2, 3], **draws
     )
     # Row 0 (frame 12 of 40): every window frame is mid-episode, supervised by 4 windows: 1/4 each.
     # Row 1 (frame 30 of 33): frames 18, 22, 26, 30 are supervised by 4, 3, 2, 1 windows.
@@ -139,14 +141,12 @@ def test_burn_in_bank_consolidates_like_inference_and_feeds_the_window():
     loss, _ = policy.forward(batch, **draws)
 
     valid = torch.ones(B, H + W, dtype=torch.bool)
-    p, c = policy._encode_frames(batch[IMAGE_KEY], valid, batch)
-    frame = policy._frame_index(batch, policy._episode_rows(batch))
-    t = policy._memory_timesteps(frame)
+    p, c = policy.model.encode(batch[IMAGE_KEY], valid, *prompt(batch))
+    windows = policy.training_windows(batch)
+    t, chunks, pad = windows.timesteps, windows.chunks, windows.chunk_pad
     memory, expert = policy.model.memory, policy.model.action_expert
     state = memory.empty_state(B)
     R = policy.config.repeated_diffusion_steps
-    chunks = batch["action"][:, policy._chunk_index]
-    pad = batch["action_is_pad"][:, policy._chunk_index]
     losses = []
     for k in range(H + W):
         if k == H:  # the bank the window starts from: full, and older than the last L frames (merged)
@@ -156,7 +156,7 @@ def test_burn_in_bank_consolidates_like_inference_and_feeds_the_window():
         if k >= H:
             draw = {n: d.view(R, B, W, *d.shape[2:])[:, :, k - H] for n, d in draws.items()}
             losses.append(expert.loss(p_k, c_k, chunks[:, k - H], pad[:, k - H], **draw))
-    weights = policy._loss_weights(frame, policy._episode_rows(batch), torch.ones(B, W, dtype=torch.bool))
+    weights = windows.weights
     torch.testing.assert_close(loss, (torch.stack(losses, 1) * weights).sum(1).mean(), rtol=1e-5, atol=1e-6)
 
 

@@ -1,0 +1,90 @@
+"""Record a scripted expert's episodes as a LeRobotDataset that lerobot-train reads, for any env config of
+the plugin (the memory suite, Mikasa-Robo)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import av
+import datasets
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION
+from tqdm import tqdm
+
+from .common import TaskEnvConfig
+
+
+def frame_of(observation: dict, features_map: dict[str, str]) -> dict:
+    """One env observation under its dataset keys, through the env config's ``features_map`` (env key, with
+    ``/`` into nested dicts such as ``pixels/top``, -> dataset key), the map lerobot-eval applies too, so
+    that the dataset trains what the env evaluates."""
+    frame = {}
+    for env_key, dataset_key in features_map.items():
+        if dataset_key == ACTION:
+            continue
+        value = observation
+        for part in env_key.split("/"):
+            value = value[part]
+        frame[dataset_key] = value
+    return frame
+
+
+def record(
+    env_config: TaskEnvConfig,
+    episodes: int,
+    root: str | Path,
+    repo_id: str | None = None,
+    seed: int = 0,
+    use_videos: bool = True,
+    progress: bool = True,
+) -> tuple[LeRobotDataset, int]:
+    """Record ``episodes`` successful episodes of the scripted expert of ``env_config``'s task (one task)
+    in the env that config makes, which is the env to evaluate the trained policy in. Episodes use seeds
+    ``seed``, ``seed + 1``, ...; failed expert episodes are skipped, so the result is deterministic for a
+    seed. Returns the dataset and the number of episodes tried, whose ratio is the expert's success rate."""
+    if len(env_config.task_names) != 1:
+        raise ValueError(f"Record one task at a time; env.task is {env_config.task!r}.")
+    task = env_config.task_names[0]
+    env = env_config.make_env(task)
+    expert = env.get_wrapper_attr("expert_action")
+    describe = env.get_wrapper_attr("task_description")  # the episode's instruction, once it is reset
+    repo_id = repo_id or f"local/{env_config.type}_{task.lower().replace('-', '_')}"
+    # Quiet encoders: SVT-AV1 and FFmpeg would print a banner for every episode. LeRobot restores
+    # FFmpeg's native logger after each encode, so its threshold is raised too.
+    os.environ.setdefault("SVT_LOG", "1")
+    av.logging.set_level(av.logging.ERROR)
+    av.logging.set_libav_level(av.logging.ERROR)
+    datasets.disable_progress_bars()
+    dataset = LeRobotDataset.create(
+        repo_id,
+        fps=env.metadata["render_fps"],
+        features=env_config.dataset_features(use_videos),
+        root=root,
+        robot_type=env_config.robot_type,
+        use_videos=use_videos,
+    )
+    bar = tqdm(total=episodes, desc=f"Recording {repo_id}", unit="episode", disable=not progress)
+    tried = 0
+    while dataset.meta.total_episodes < episodes:
+        observation, _ = env.reset(seed=seed + tried)
+        tried += 1
+        instruction = describe()
+        frames, done, info = [], False, {}
+        while not done:
+            action = expert()
+            frames.append(
+                frame_of(observation, env_config.features_map) | {ACTION: action, "task": instruction}
+            )
+            observation, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+        if not info.get("is_success"):
+            continue
+        for frame in frames:
+            dataset.add_frame(frame)
+        dataset.save_episode()
+        bar.update(1)
+    bar.close()
+    env.close()
+    dataset.finalize()
+    return dataset, tried

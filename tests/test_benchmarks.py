@@ -1,0 +1,54 @@
+"""The memory experiments' skeleton (``experiment.Study``: record once, train once, one saved result per
+variant, a published table), run through two benchmarks at smoke size, one per env type."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from helpers import run
+
+ROOT = Path(__file__).parents[1]
+
+
+def benchmark(module: str, *args: str) -> subprocess.CompletedProcess:
+    """``python -m benchmarks.<module> ARGS`` from the repository root, as the benchmarks' READMEs run them."""
+    return run(sys.executable, "-m", f"benchmarks.{module}", *args, cwd=ROOT)
+
+
+@pytest.mark.slow
+def test_the_ablations_record_train_evaluate_publish_and_resume(tmp_path):
+    args = ["--episodes", "3", "--steps", "2", "--eval-episodes", "2", "--only", "memory: none"]
+    args += ["--output", str(tmp_path / "work"), "--results", str(tmp_path / "results")]
+    first = benchmark("memory_suite.ablations", *args)
+    results = json.loads((tmp_path / "results" / "ablations.json").read_text())
+    assert results["experts"]["ShellGame"]["episodes"] == 3
+    variant = results["variants"]["memory: none"]
+    assert variant["memory_type"] == "none" and variant["episodes"] == 2 and 0 <= variant["success"] <= 100
+    assert "| memory: none |" in (tmp_path / "results" / "ablations.md").read_text()
+    assert "lerobot-train" in first.stdout
+    second = benchmark("memory_suite.ablations", *args)  # resumes: nothing recorded, trained or evaluated
+    assert "recording" not in second.stdout and "lerobot-train" not in second.stdout
+    assert json.loads((tmp_path / "results" / "ablations.json").read_text()) == results
+
+
+@pytest.mark.slow
+def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
+    args = ["--episodes", "2", "--steps", "2", "--eval-episodes", "1", "--training-seed-episodes", "0"]
+    args += [
+        "--variants",
+        "no memory",
+        "--output",
+        str(tmp_path / "work"),
+        "--results",
+        str(tmp_path / "results"),
+    ]
+    benchmark("mikasa.memory_vs_none", *args)
+    results = json.loads((tmp_path / "results" / "memory_vs_none.json").read_text())
+    row = results["RememberColor3-VLA-v0"]["no memory"]
+    assert row["episodes"] == 1 and row["train_steps"] == 2
+    assert sum(row["outcomes"].values()) == pytest.approx(100.0)  # every episode has one outcome
+    assert results["experts"]["RememberColor3-VLA-v0"]["tried"] >= 2
+    assert (tmp_path / "results" / "memory_vs_none.png").stat().st_size > 0
