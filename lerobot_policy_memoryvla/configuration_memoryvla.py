@@ -458,6 +458,11 @@ class MemoryVLAConfig(PreTrainedConfig):
         return self.window_offsets if self.loss_frames == "all" else [0]
 
     @property
+    def supervised_positions(self) -> list[int]:
+        """Where the supervised frames sit in the window (indices into ``window_offsets``)."""
+        return [self.window_offsets.index(o) for o in self.supervised_offsets]
+
+    @property
     def observation_delta_indices(self) -> list[int]:
         return self.burn_in_offsets + self.window_offsets
 

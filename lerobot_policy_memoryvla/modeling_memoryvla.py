@@ -411,9 +411,16 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                 state = self.model.memory.empty_state(valid.shape[0], device=p_h.device)
                 *_, state = self.model.memory(state, p_h, c_h, t[:, :H], valid[:, :H], frames=[])
         p, c = self.model.encode(images[:, H:], valid[:, H:], tokens, mask)  # [B, W, ...]
-        supervised = [self.config.window_offsets.index(o) for o in self.config.supervised_offsets]
         losses = self.model.window_loss(
-            p, c, t[:, H:], valid[:, H:], windows.chunks, windows.chunk_pad, supervised, state=state, **noise
+            p,
+            c,
+            t[:, H:],
+            valid[:, H:],
+            windows.chunks,
+            windows.chunk_pad,
+            self.config.supervised_positions,
+            state=state,
+            **noise,
         )  # [B, S]
         per_sample = (losses * windows.weights).sum(1)  # [B]
         info = {"memory_frames": valid.float().sum(1).mean().item(), "vlm_frames": int(valid.sum())}

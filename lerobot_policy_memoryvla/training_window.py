@@ -200,7 +200,7 @@ def training_windows(
     action_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(actions.shape[:2], dtype=torch.bool))
     if config.action_padding == "neutral":  # the preprocessor filled them: supervise every step
         action_pad = torch.zeros_like(action_pad)
-    supervised = [H + config.window_offsets.index(o) for o in config.supervised_offsets]
+    supervised = [H + k for k in config.supervised_positions]  # in the loaded frames
     return TrainingWindows(
         images=images,
         valid=valid,
