@@ -61,12 +61,22 @@ $(LIBERO_STAMP): $(STAMP)
 # (mikasa-robo-suite pins torch 2.2 and gymnasium 0.29, mani_skill pins mplib, which has no Python 3.12
 # wheel); what they import comes next, pinned. Debian bookworm's lavapipe (Mesa 22.3) cannot render for
 # SAPIEN, so Mesa 25's from bookworm-backports is unpacked into $(VENV)/vulkan (the system's Mesa is left
-# alone); the plugin points VK_ICD_FILENAMES at it when unset. Then a smoke test renders one episode step.
-MIKASA_NO_DEPS := mani_skill==3.0.1 sapien==3.0.3 mikasa-robo-suite==0.0.5 pytorch_kinematics==0.7.6
+# alone); the plugin points VK_ICD_FILENAMES at it when unset. mikasa-robo-suite 1.0.0 declares
+# Requires-Python <3.12, which pip honours by offering only 0.0.5: --ignore-requires-python installs it.
+# ShellGame* need ManiSkill's YCB mug: it goes to $(VENV)/maniskill (the plugin sets MS_ASSET_DIR there when
+# unset), linked from ManiSkill's own download if you have one ($$MS_ASSET_DIR or ~/.maniskill), else copied
+# from YCB_DIR=/path/to/mani_skill2_ycb, else downloaded by ManiSkill (needs the Hugging Face hub).
+# Then a smoke test renders ShellGameTouch-VLA-v0.
+MIKASA_NO_DEPS := mani_skill==3.0.1 sapien==3.0.3 pytorch_kinematics==0.7.6
+MIKASA_SUITE := mikasa-robo-suite==1.0.0
 MIKASA_DEPS := dacite==1.9.3 h5py==3.16.0 GitPython==3.2.1 tabulate==0.10.0 transforms3d==0.4.2 \
   trimesh==5.2.5 imageio==2.38.2 imageio-ffmpeg==0.8.2 defusedxml==0.7.1 tyro==1.0.17 lxml==6.2.1 \
   pyperclip==1.11.0 importlib_resources==7.1.0 ipython==9.19.1 absl-py==2.5.1 pytorch-seed==0.2.0 \
-  arm_pytorch_utilities==0.5.0
+  arm_pytorch_utilities==0.5.0 colorama==0.4.6 tensorboard==2.22.0
+YCB_DIR ?=
+MS_ASSETS = $(realpath $(VENV))/maniskill/data/assets
+MUG_FILES := info_pick_v0.json models/025_mug/textured.obj models/025_mug/textured.mtl \
+  models/025_mug/texture_map.jpg models/025_mug/collision.ply
 VULKAN = $(realpath $(VENV))/vulkan
 APT_PRIVATE = -o Dir::Etc::SourceList=$(VULKAN)/sources.list -o Dir::Etc::SourceParts=/dev/null \
   -o Dir::State::Lists=$(VULKAN)/lists -o Dir::Cache=$(VULKAN)/cache -o Debug::NoLocking=1
@@ -80,7 +90,22 @@ $(MIKASA_STAMP): $(STAMP)
 	    { echo "SAPIEN renders with Vulkan: install libvulkan1 and libllvm15 (apt-get, as root), then retry." >&2; exit 1; }; \
 	fi
 	$(VENV)/bin/pip install --quiet --no-deps $(MIKASA_NO_DEPS)
+	$(VENV)/bin/pip install --quiet --no-deps --ignore-requires-python $(MIKASA_SUITE)
 	$(VENV)/bin/pip install --quiet $(MIKASA_DEPS)
+	@ycb=$(MS_ASSETS)/mani_skill2_ycb; mine=$${MS_ASSET_DIR:-$$HOME/.maniskill}/data/assets/mani_skill2_ycb; \
+	has_mug() { for f in $(MUG_FILES); do [ -f "$$1/$$f" ] || return 1; done; }; \
+	if has_mug "$$ycb"; then :; \
+	elif has_mug "$$mine"; then echo "Linking ManiSkill's YCB download $$mine into $(VENV)/maniskill"; \
+	  mkdir -p $(MS_ASSETS) && rm -rf "$$ycb" && ln -s "$$(realpath $$mine)" "$$ycb"; \
+	elif [ -n "$(YCB_DIR)" ]; then \
+	  has_mug "$(YCB_DIR)" || { echo "YCB_DIR=$(YCB_DIR) lacks the mug: it needs $(MUG_FILES)" >&2; exit 1; }; \
+	  echo "Copying the YCB mug from $(YCB_DIR) into $(VENV)/maniskill"; \
+	  mkdir -p $(MS_ASSETS) && rm -rf "$$ycb" && cp -r "$(YCB_DIR)" "$$ycb"; \
+	else echo "Downloading ManiSkill's YCB assets into $(VENV)/maniskill"; \
+	  MS_ASSET_DIR=$(realpath $(VENV))/maniskill $(VENV)/bin/python -m mani_skill.utils.download_asset ycb -y || \
+	    { echo "ShellGame* need ManiSkill's YCB mug and it could not be downloaded. Offline, give a copy of" \
+	      "mani_skill2_ycb with $(MUG_FILES): make mikasa YCB_DIR=/path/to/mani_skill2_ycb" >&2; exit 1; }; \
+	fi
 	@if [ ! -f $(VULKAN)/lvp_icd.json ]; then \
 	  command -v apt-get >/dev/null || { echo "Mesa 25's lavapipe comes from Debian's bookworm-backports: needs apt-get." >&2; exit 1; }; \
 	  echo "Unpacking Mesa 25's software Vulkan driver (bookworm-backports) into $(VULKAN)"; \

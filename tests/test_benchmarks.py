@@ -36,7 +36,7 @@ def test_the_ablations_record_train_evaluate_publish_and_resume(tmp_path):
 
 @pytest.mark.slow
 def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
-    args = ["--episodes", "2", "--steps", "2", "--eval-episodes", "1", "--training-seed-episodes", "0"]
+    args = ["--episodes", "2", "--steps", "2", "--eval-episodes", "1", "--far-seed-episodes", "1"]
     args += [
         "--variants",
         "no memory",
@@ -47,8 +47,11 @@ def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
     ]
     benchmark("mikasa.memory_vs_none", *args)
     results = json.loads((tmp_path / "results" / "memory_vs_none.json").read_text())
-    row = results["RememberColor3-VLA-v0"]["no memory"]
-    assert row["episodes"] == 1 and row["train_steps"] == 2
+    row = results["ShellGameTouch-VLA-v0"]["no memory"]
+    assert row["episodes"] == 1 and row["train_steps"] == 2 and row["seed"] == 4242424242
+    assert row["far seeds"]["episodes"] == 1 and row["far seeds"]["seed"] == 7_000_000
     assert sum(row["outcomes"].values()) == pytest.approx(100.0)  # every episode has one outcome
-    assert results["experts"]["RememberColor3-VLA-v0"]["tried"] >= 2
+    assert results["experts"]["ShellGameTouch-VLA-v0"]["tried"] >= 2
+    table = (tmp_path / "results" / "memory_vs_none.md").read_text()
+    assert "| ShellGameTouch-VLA-v0 | no memory |" in table and "88.0%, 33.0%" in table  # the paper's numbers
     assert (tmp_path / "results" / "memory_vs_none.png").stat().st_size > 0

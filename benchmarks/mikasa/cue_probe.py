@@ -1,22 +1,19 @@
-"""Where does a Mikasa-Robo RememberColor checkpoint lose the cue? Linear probes before and after memory.
+"""Where does a Mikasa-Robo checkpoint lose the cue? Linear probes before and after memory.
 
 Two places, each probed with a ridge classifier fitted on the first 2/3 of the episodes and scored on the
-rest:
+rest, for the right target (ShellGameTouch: the ball's slot, left / middle / right; RememberColor: the
+cue's colour):
 
-* the cue frame (the target cube alone in the centre), encoded by the checkpoint's VLM exactly as at
-  inference: is the colour in the cognitive token and in the perceptual tokens, i.e. in what the bank
-  stores?
-* the first model call after the reveal (all cubes shown, the arm not moved yet), reached by rolling the
-  policy out with ``select_action`` as lerobot-eval does: the current tokens cannot tell the target (every
-  cube is in view), so the colour or the target's place (left / middle / right) in the *fused* tokens can
-  only come from what retrieval read from the bank.
+* the cue frame, encoded by the checkpoint's VLM exactly as at inference: is the answer in the cognitive
+  token and in the perceptual tokens, i.e. in what the bank stores?
+* the first model call once actions act (the mugs down, the cubes shown, the arm not moved yet), reached by
+  rolling the policy out with ``select_action`` as lerobot-eval does: the current tokens cannot tell the
+  target, so the answer in the *fused* tokens can only come from what retrieval read from the bank.
 
 High on the cue frame and at chance after fusion means the cue is stored but not retrieved.
-``--name-target colour|place`` gives every frame the instruction that names the target that way (for the
-checkpoints of ``python -m benchmarks.mikasa.oracle``): then the current cognitive token can hold the answer too.
 
-    python -m benchmarks.mikasa.cue_probe CHECKPOINT [--episodes 120] [--first-seed 5000]
-        [--name-target colour|place]
+    python -m benchmarks.mikasa.cue_probe CHECKPOINT [--task ShellGameTouch-VLA-v0] [--episodes 120]
+        [--first-seed 5000]
 """
 
 from __future__ import annotations
@@ -29,8 +26,8 @@ import torch
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from benchmarks.harness import load_checkpoint, policy_batch, results_path, write_results
-from benchmarks.mikasa.oracle import target_instruction, target_place
 from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
+from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
 
 
 def ridge_accuracy(x: np.ndarray, y: np.ndarray, n_train: int, penalty: float = 10.0) -> float:
@@ -54,7 +51,7 @@ def cue_tokens(policy, batch) -> dict[str, np.ndarray]:
 
 
 def choice_tokens(policy, pre, post, env, observation, instruction: str) -> dict[str, np.ndarray]:
-    """Roll the policy out up to its first model call after the reveal; that call's tokens before and
+    """Roll the policy out up to its first model call once actions act; that call's tokens before and
     after the memory step."""
     calls = []
 
@@ -65,10 +62,9 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> dict
 
     hook = policy.model.memory.register_forward_hook(record)
     try:
-        sim = env.unwrapped
+        acts_from = touch_scene(env.env).acts_from
         while True:
-            state = sim.expert_state()
-            revealed = state["step"] >= state["reveal_step"]
+            revealed = int(env.unwrapped.elapsed_steps[0]) >= acts_from
             n_calls = len(calls)
             batch = policy_batch([observation], [instruction], pre)
             with torch.inference_mode():
@@ -94,55 +90,49 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("--episodes", type=int, default=120)
     parser.add_argument("--first-seed", type=int, default=5000)
-    parser.add_argument(
-        "--name-target", choices=("colour", "place"), help="instructions that name the target this way"
-    )
+    parser.add_argument("--task", default="ShellGameTouch-VLA-v0")
     parser.add_argument("--json", type=Path, default=results_path(__file__), help="where the scores go")
     args = parser.parse_args()
     policy, pre, post = load_checkpoint(args.checkpoint)
-    env = make_mikasa_env("RememberColor3-VLA-v0")
-    features: dict[str, dict[str, list]] = {"cue frame": {}, "first call after the reveal": {}}
-    colour, place = [], []
+    env = make_mikasa_env(args.task)
+    features: dict[str, dict[str, list]] = {"cue frame": {}, "first call once actions act": {}}
+    target = []
     for seed in range(args.first_seed, args.first_seed + args.episodes):
         torch.manual_seed(0)
         observation, _ = env.reset(seed=seed)
         policy.reset()
-        state = env.unwrapped.expert_state()
-        colour.append(state["target"])
-        place.append(target_place(state))
-        instruction = (
-            target_instruction(env, args.name_target) if args.name_target else env.task_description()
-        )
+        target.append(touch_scene(env.env).right)
+        instruction = env.task_description()
         frames = {
             "cue frame": cue_tokens(policy, policy_batch([observation], [instruction], pre)),
-            "first call after the reveal": choice_tokens(policy, pre, post, env, observation, instruction),
+            "first call once actions act": choice_tokens(policy, pre, post, env, observation, instruction),
         }
         for frame, tokens in frames.items():
             for name, x in tokens.items():
                 features[frame].setdefault(name, []).append(x)
+    chance = 100 / len(touch_scene(env.env).candidates)
     env.close()
     n_train = 2 * args.episodes // 3
     print(
-        f"{args.checkpoint} ({policy.config.memory_type} memory"
-        + (f", target named by its {args.name_target}" if args.name_target else "")
-        + f"): {args.episodes} episodes from seed "
-        f"{args.first_seed}, probes fitted on {n_train}, scored on {args.episodes - n_train} (chance 33%)"
+        f"{args.checkpoint} ({policy.config.memory_type} memory) on {args.task}: {args.episodes} episodes "
+        f"from seed {args.first_seed}, probes fitted on {n_train}, scored on {args.episodes - n_train} "
+        f"(chance {chance:.0f}%)"
     )
     results = {}
     for frame, tokens in features.items():
         print(f"  {frame}:")
         for name, x in tokens.items():
             x = np.stack(x).astype(np.float64)
-            scores = {"colour": 100 * ridge_accuracy(x, np.array(colour), n_train)}
-            if frame != "cue frame":
-                scores["target's place"] = 100 * ridge_accuracy(x, np.array(place), n_train)
-            results[f"{frame}: {name}"] = scores
-            print(
-                f"    {name} ({x.shape[1]} features): "
-                + ", ".join(f"{k} {v:.0f}%" for k, v in scores.items())
-            )
+            results[f"{frame}: {name}"] = score = 100 * ridge_accuracy(x, np.array(target), n_train)
+            print(f"    {name} ({x.shape[1]} features): right target {score:.0f}%")
     write_results(
-        args.json, {"checkpoint": str(args.checkpoint), "episodes": args.episodes, "accuracy": results}
+        args.json,
+        {
+            "checkpoint": str(args.checkpoint),
+            "task": args.task,
+            "episodes": args.episodes,
+            "accuracy": results,
+        },
     )
 
 

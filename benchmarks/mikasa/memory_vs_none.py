@@ -1,19 +1,21 @@
-"""Mikasa-Robo RememberColor: MemoryVLA with memory against the same model without, through the LeRobot CLIs.
+"""Mikasa-Robo 1.0.0, the MemoryVLA paper's five tasks: MemoryVLA with memory against the same model without,
+through the LeRobot CLIs.
 
-For each task: record the scripted expert's demonstrations (``python -m lerobot_policy_memoryvla.envs.mikasa
-record``), lerobot-train the ``cpu`` preset with ``memory_type=both`` (history windows with a burn-in that
-reaches back to the cue) and ``none`` (no burn-in, which it cannot use), then lerobot-eval each checkpoint
-in ``--env.type=mikasa`` from the benchmark's evaluation seed. Prints a table with 95% Wilson intervals,
-chance and the failure breakdown (success / reached the right cube without stopping there / reached a wrong
-cube first / reached no cube) and how often the first cube reached was the target. Each checkpoint is
-also evaluated on the first recorded seeds (``--training-seed-episodes``): a policy that picks the target
-there far more often than on the evaluation seeds has memorised the demonstrations' layouts instead of
-remembering the cue. Writes results/memory_vs_none.{json,md,png}. Resumable: a dataset, checkpoint or
-evaluation already in ``--output`` is reused.
+For each task: record the privileged scripted expert's demonstrations (``python -m
+lerobot_policy_memoryvla.envs.mikasa record``; its success rate is kept), lerobot-train the ``cpu`` preset
+with ``memory_type=both`` (history windows with a burn-in that reaches back to the cue) and ``none`` (no
+burn-in, which it cannot use), then lerobot-eval each checkpoint in ``--env.type=mikasa`` on the
+benchmark's seeds (from 4242424242: the first 50 are the official protocol's 50) and on seeds far from them
+(from 7,000,000: nothing is tuned to the evaluation seeds). Prints a table with 95% Wilson intervals,
+chance, the expert's rate, the paper's MemoryVLA and pi0 numbers, and the failure breakdown (the right
+target reached first but not held / a wrong target reached first / none reached). Writes
+results/<name>.{json,md,png}. Resumable: a dataset, checkpoint or evaluation already in ``--output`` is
+reused, so two processes (``--variants memory`` and ``--variants "no memory"``, ``--threads 1``) can train
+side by side before a last run with both writes the table.
 
-    python -m benchmarks.mikasa.memory_vs_none [--tasks RememberColor3-VLA-v0,...] [--steps N] [--output outputs/mikasa]
+    python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--output outputs/mikasa]
 
-Needs ``make mikasa``. Not part of CI: about 45 minutes of training per variant on a 2-core CPU.
+Needs ``make mikasa``. Not part of CI: tens of minutes of training per variant on a 2-core CPU.
 """
 
 from __future__ import annotations
@@ -29,7 +31,16 @@ from lerobot_policy_memoryvla.envs.mikasa.env_config import OUTCOMES
 from lerobot_policy_memoryvla.experiment import Clock, Study, TrainSettings, bar_plot, evaluate, pooled
 
 EVAL_SEED = 4242424242  # the evaluation seed of the Mikasa-Robo benchmark's protocol
+FAR_SEED = 7_000_000  # seeds far from the benchmark's and the demonstrations'
 RECORD_SEED = 0  # the first seed of the recorded demonstrations
+# The paper's Table (Mikasa-Robo, 100 episodes per task): task -> (MemoryVLA, pi0) success in %.
+PAPER = {
+    "ShellGameTouch": (88, 33),
+    "InterceptMedium": (24, 42),
+    "RememberColor3": (44, 35),
+    "RememberColor5": (30, 22),
+    "RememberColor9": (20, 15),
+}
 # name -> (memory_type, policy overrides); the last one is not the authors' training (memory_entry_gradient)
 VARIANTS = {
     "memory": ("both", {}),
@@ -37,23 +48,30 @@ VARIANTS = {
     "memory + entry gradient": ("both", {"memory_entry_gradient": "true"}),
 }
 # The cpu preset at the memory demo's settings: a call every 4 steps, chunks of 8, windows of 3 frames 4
-# steps apart and a burn-in of 3 more (the whole 25-step episode), lr 1e-3, no augmentation.
-SETTINGS = TrainSettings(preset="cpu", steps=3000)
+# steps apart and a burn-in of 3 more (24 steps back: the cue from any step of a 30-step episode), lr 1e-3,
+# no augmentation.
+SETTINGS = TrainSettings(preset="cpu", steps=2000)
 
 
-def chance(task: str) -> float:
-    return 100 / int("".join(c for c in task.split("-")[0] if c.isdigit()))
+def family(task: str) -> str:
+    return task.split("-")[0]
+
+
+def chance(task: str) -> float | None:
+    """A perfect reacher's success without memory: 1 / the number of candidates (None: no candidates)."""
+    if family(task) == "ShellGameTouch":
+        return 100 / 3
+    digits = "".join(c for c in family(task) if c.isdigit())
+    return 100 / int(digits) if family(task).startswith("RememberColor") else None
 
 
 def main() -> None:
     parser = study_parser(__file__, __doc__, "outputs/mikasa", SETTINGS.steps)
-    parser.add_argument("--tasks", default="RememberColor3-VLA-v0")
+    parser.add_argument("--tasks", default="ShellGameTouch-VLA-v0")
     parser.add_argument(
-        "--training-seed-episodes",
-        type=int,
-        default=30,
-        help="also evaluate on the first N recorded seeds (the demonstrations' own layouts); 0 = skip",
+        "--far-seed-episodes", type=int, default=50, help=f"also evaluate from seed {FAR_SEED:,}; 0 = skip"
     )
+    parser.add_argument("--threads", type=int, default=None, help="torch threads of each lerobot-train")
     parser.add_argument(
         "--variants", default="memory,no memory", help=f"comma-separated, of {list(VARIANTS)}"
     )
@@ -61,27 +79,38 @@ def main() -> None:
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
-        dataset = study.dataset(MikasaEnv(task=task), args.episodes, seed=RECORD_SEED)
+        # whole episodes: the demonstrations hold still at the target after the first success
+        dataset = study.dataset(MikasaEnv(task=task, end_on_success=False), args.episodes, seed=RECORD_SEED)
         for name in [v.strip() for v in args.variants.split(",")]:
             memory_type, overrides = VARIANTS[name]
             settings = replace(
-                SETTINGS, steps=args.steps, policy_overrides={**SETTINGS.policy_overrides, **overrides}
+                SETTINGS,
+                steps=args.steps,
+                threads=args.threads,
+                policy_overrides={**SETTINGS.policy_overrides, **overrides},
             ).with_memory_type(memory_type)
 
             def run(task=task, name=name, settings=settings, dataset=dataset) -> dict:
                 checkpoint = study.checkpoint(dataset, f"{task} {name}", settings)
                 tag = checkpoint.parents[2].name.removeprefix("train_")
                 row = evaluate_outcomes(
-                    checkpoint, task, args.output / f"eval_{tag}", args.eval_episodes, EVAL_SEED, study.clock
+                    checkpoint,
+                    task,
+                    args.output / f"eval_{tag}",
+                    args.eval_episodes,
+                    EVAL_SEED,
+                    study.clock,
+                    args.threads,
                 )
-                if args.training_seed_episodes:  # the recorded seeds: how much of the choice is memorised
-                    row["training seeds"] = evaluate_outcomes(
+                if args.far_seed_episodes:
+                    row["far seeds"] = evaluate_outcomes(
                         checkpoint,
                         task,
-                        args.output / f"eval_{tag}_training_seeds",
-                        args.training_seed_episodes,
-                        RECORD_SEED,
+                        args.output / f"eval_{tag}_far",
+                        args.far_seed_episodes,
+                        FAR_SEED,
                         study.clock,
+                        args.threads,
                     )
                 # a reused checkpoint may come from a run with other --steps: read what it was trained for
                 row["train_steps"] = json.loads((checkpoint / "train_config.json").read_text())["steps"]
@@ -90,35 +119,41 @@ def main() -> None:
             study.variant(task, name, run=run)
     tasks = {task: row for task, row in study.results.items() if task != "experts"}
     groups = {task: {name: row[name] for name in VARIANTS if name in row} for task, row in tasks.items()}
-    study.publish(table(tasks), lambda path: bar_plot(groups, {task: chance(task) for task in tasks}, path))
+    experts = study.results.get("experts", {})
+    study.publish(
+        table(tasks, experts), lambda path: bar_plot(groups, {task: chance(task) for task in tasks}, path)
+    )
 
 
 def evaluate_outcomes(
-    checkpoint: Path, task: str, output: Path, episodes: int, seed: int, clock: Clock
+    checkpoint: Path, task: str, output: Path, episodes: int, seed: int, clock: Clock, threads: int | None
 ) -> dict:
     """lerobot-eval of ``checkpoint`` on ``episodes`` episodes from ``seed`` (reused when already there):
-    success with its interval, the outcome shares, and how often the first cube reached was the target."""
+    success with its interval and the outcome shares."""
     outcome_log = output.parent / f"{output.name}_outcomes.jsonl"
     if not (output / "eval_info.json").exists():
         clock.log(f"{task}: evaluating {checkpoint.parents[2].name} on {episodes} episodes from seed {seed}")
         outcome_log.unlink(missing_ok=True)
         env = MikasaEnv(task=task, outcome_log=str(outcome_log))
-        evaluate(checkpoint, env, output, clock, episodes, seed=seed)
+        evaluate(checkpoint, env, output, clock, episodes, seed=seed, threads=threads)
     overall = json.loads((output / "eval_info.json").read_text())["overall"]
     outcomes = Counter(json.loads(line)["outcome"] for line in outcome_log.read_text().splitlines())
-    reached = outcomes["success"] + outcomes["right cube"] + outcomes["wrong cube"]
     return {
         **pooled([overall]),
-        "outcomes": {key: 100 * outcomes[key] / overall["n_episodes"] for key in OUTCOMES},
-        "right of reached": 100 * (reached - outcomes["wrong cube"]) / max(reached, 1),
+        "seed": seed,
+        "outcomes": {key: 100 * outcomes[key] / overall["n_episodes"] for key in [*OUTCOMES, "failure"]},
     }
 
 
-def table(results: dict) -> str:
+def percent(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}%"
+
+
+def table(results: dict, experts: dict) -> str:
     lines = [
-        "| task | variant | success (95% interval) | episodes | right cube, not held | wrong cube | no cube "
-        "| target of the cubes reached | chance | training seeds: success, target of reached |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| task | variant | success (95% interval) | episodes (official 50 first) | right target, not held "
+        "| wrong target | none reached | far seeds: success | chance | expert | paper: MemoryVLA, pi0 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, row in results.items():
         for name in VARIANTS:
@@ -126,16 +161,19 @@ def table(results: dict) -> str:
                 continue
             r, o = row[name], row[name]["outcomes"]
             low, high = r["interval"]
-            seen = r.get("training seeds")
-            memorised = (
-                f"{seen['success']:.0f}%, {seen['right of reached']:.0f}% ({seen['episodes']} episodes)"
-                if seen
+            far = row[name].get("far seeds")
+            far_cell = (
+                f"{far['success']:.1f}% [{far['interval'][0]:.1f}, {far['interval'][1]:.1f}] (n={far['episodes']})"
+                if far
                 else "-"
             )
+            expert = experts.get(task)
+            memory_vla, pi0 = PAPER.get(family(task), (None, None))
             lines.append(
                 f"| {task} | {name} | {r['success']:.1f}% [{low:.1f}, {high:.1f}] | {r['episodes']} | "
-                f"{o['right cube']:.1f}% | {o['wrong cube']:.1f}% | {o['no cube']:.1f}% | "
-                f"{r.get('right of reached', float('nan')):.0f}% | {chance(task):.1f}% | {memorised} |"
+                f"{o['right target not held']:.1f}% | {o['wrong target']:.1f}% | {o['none reached']:.1f}% | "
+                f"{far_cell} | {percent(chance(task))} | {percent(expert and expert['success'])} | "
+                f"{percent(memory_vla)}, {percent(pi0)} |"
             )
     return "\n".join(lines)
 

@@ -1,0 +1,107 @@
+"""Privileged scripted experts for the MemoryVLA paper's Mikasa-Robo tasks, and what the failure breakdown
+reads, both from 1.0.0's simulator state (env row 0).
+
+* Touch tasks (ShellGameTouch, RememberColor3/5/9): ``TouchScene`` names the candidates (the three mugs; the
+  cubes), the right one (``cup_with_ball_number``; ``true_color_indices``), the step from which actions act
+  (after the cue, plus the empty phase for RememberColor: ``cue_steps_per_env``, ``empty_steps_per_env``)
+  and the success radius. The expert stands still until then and moves the TCP straight to a point just
+  above the right candidate, slowing down to stop there (success needs the arm static).
+
+InterceptMedium has no expert yet (a pushing controller for the rolling ball is open work: the arm cannot
+reach the ball's starting side, y < -0.55 m, and meeting it head-on knocks it back).
+
+``pd_ee_delta_pose`` moves the TCP by at most 0.1 m per step for an action of 1, so an xyz error ``e``
+maps to the action ``e / 0.1``, clipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+ACTION_DIM = 7  # dx, dy, dz, droll, dpitch, dyaw, gripper
+STEP_METRES = 0.1  # pd_ee_delta_pose: the TCP displacement of a unit action
+MUG_HOVER = 0.07  # the expert's TCP height above a mug's pose (success: within 0.08 m of it)
+CUBE_HOVER = 0.03  # ... above a cube's centre (success: within 0.05 m of it; 0.025 brushed the cube)
+
+
+@dataclass(frozen=True)
+class TouchScene:
+    """A touch task's candidates (id -> position [3], now), the right one, the first step at which actions
+    act, the success radius, and the expert's height above the right candidate."""
+
+    candidates: dict[int, np.ndarray]
+    right: int
+    acts_from: int
+    tcp: np.ndarray
+    radius: float
+    hover: float
+
+
+def touch_scene(env: gym.Env) -> TouchScene | None:
+    """The ``TouchScene`` of a ShellGameTouch or RememberColor3/5/9 env (VLA or older id); None for any
+    other task."""
+    sim = env.unwrapped
+    family = sim.spec.id.split("-")[0]
+    tcp = sim.agent.tcp.pose.p[0].numpy().astype(np.float64)
+    if family == "ShellGameTouch":
+        mugs = (sim.mug_left, sim.mug_center, sim.mug_right)
+        return TouchScene(
+            candidates={i: mug.pose.p[0].numpy().astype(np.float64) for i, mug in enumerate(mugs)},
+            right=int(sim.cup_with_ball_number[0]),
+            acts_from=int(sim.cue_steps_per_env[0]) if hasattr(sim, "cue_steps_per_env") else sim.TIME_OFFSET,
+            tcp=tcp,
+            radius=float(sim.GOAL_THRESH),
+            hover=MUG_HOVER,
+        )
+    if family in ("RememberColor3", "RememberColor5", "RememberColor9"):
+        if hasattr(sim, "cue_steps_per_env"):
+            acts_from = int(sim.cue_steps_per_env[0] + sim.empty_steps_per_env[0])
+        else:
+            acts_from = sim.TIME_OFFSET + sim.DELTA_TIME + 1
+        return TouchScene(
+            candidates={key: cube.pose.p[0].numpy().astype(np.float64) for key, cube in sim.cubes.items()},
+            right=int(sim.true_color_indices[0]),
+            acts_from=acts_from,
+            tcp=tcp,
+            radius=float(sim.GOAL_THRESH),
+            hover=CUBE_HOVER,
+        )
+    return None
+
+
+def _towards(tcp: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    action = np.zeros(ACTION_DIM, dtype=np.float32)
+    action[:3] = np.clip((goal - tcp) / STEP_METRES, -1.0, 1.0)
+    return action
+
+
+def touch_action(scene: TouchScene, step: int, candidate: int | None = None) -> np.ndarray:
+    """Still until actions act, then to just above the right candidate (or ``candidate``)."""
+    if step < scene.acts_from:
+        return np.zeros(ACTION_DIM, dtype=np.float32)
+    goal = scene.candidates[scene.right if candidate is None else candidate].copy()
+    goal[2] += scene.hover
+    return _towards(scene.tcp, goal)
+
+
+def expert_action(env: gym.Env, candidate: int | None = None) -> np.ndarray:
+    """The scripted expert's action for the env's current state (``candidate``: touch that one instead of
+    the right one, for tests and probes)."""
+    scene = touch_scene(env)
+    if scene is not None:
+        return touch_action(scene, int(env.unwrapped.elapsed_steps[0]), candidate)
+    raise NotImplementedError(
+        f"No scripted expert for {env.unwrapped.spec.id}: only ShellGameTouch and RememberColor3/5/9."
+    )
+
+
+def reached(scene: TouchScene) -> list[int]:
+    """The candidates within the success radius of the TCP now."""
+    return [
+        key
+        for key, position in scene.candidates.items()
+        if np.linalg.norm(position - scene.tcp) <= scene.radius
+    ]
