@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from benchmarks.harness import results_path, write_results
-from lerobot_policy_memoryvla.envs.mikasa.experts import expert_action, reached, touch_scene
+from lerobot_policy_memoryvla.envs.mikasa.experts import Reached, expert_action
 from lerobot_policy_memoryvla.envs.mikasa.suite import simulator
 from lerobot_policy_memoryvla.experiment import wilson_interval
 
@@ -34,19 +34,13 @@ def play(env: gym.Env, seed: int) -> tuple[bool, int | None, str]:
     from mani_skill.utils import gym_utils  # after the plugin's env package has pointed it at the assets
 
     env.reset(seed=seed)
-    first_success, order = None, []
+    first_success, reached = None, Reached()
     for step in range(gym_utils.find_max_episode_steps_value(env)):
         _, _, _, _, info = env.step(torch.as_tensor(expert_action(env)))
-        scene = touch_scene(env)
-        if scene is not None and step + 1 >= scene.acts_from:
-            order += [key for key in reached(scene) if key not in order]
+        reached.note(env)
         if first_success is None and bool(info["success"][0]):
             first_success = step + 1
-    if first_success is not None:
-        return True, first_success, "success"
-    if not order:
-        return False, None, "none reached"
-    return False, None, "right target not held" if order[0] == touch_scene(env).right else "wrong target"
+    return first_success is not None, first_success, reached.outcome(env, first_success is not None)
 
 
 def main() -> None:

@@ -27,7 +27,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from ..common import TaskEnvConfig
-from .experts import expert_action, reached, touch_scene
+from .experts import Reached, expert_action
 from .suite import instruction, official_env, task_ids
 
 IMAGE_SIZE = 128  # both Mikasa-Robo cameras render 128 x 128
@@ -67,7 +67,7 @@ class LeRobotMikasa(gym.Wrapper):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (len(ACTION_NAMES),), np.float32)
         self._seed: int | None = None
         self._frame = np.zeros((IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
-        self._reached: list[int] = []
+        self._reached = Reached()
         self._succeeded = False
 
     def task_description(self) -> str:
@@ -91,7 +91,7 @@ class LeRobotMikasa(gym.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         raw, _ = self.env.reset(seed=seed, options=options)
-        self._seed, self._reached, self._succeeded = seed, [], False
+        self._seed, self._reached, self._succeeded = seed, Reached(), False
         return self._observation(raw), {"is_success": False}
 
     def step(self, action):
@@ -100,31 +100,16 @@ class LeRobotMikasa(gym.Wrapper):
         action = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(len(ACTION_NAMES))
         raw, reward, _, truncated, info = self.env.step(action)
         self._succeeded |= bool(info["success"][0])  # the benchmark scores success at any step
-        self._note_reached()
+        self._reached.note(self.env)
         # ManiSkill terminates at success; the benchmark plays on to the step limit (end_on_success=False).
         terminated, truncated = self.end_on_success and self._succeeded, bool(truncated)
         if (terminated or truncated) and self.outcome_log:
             self._log_outcome(self._succeeded)
         return self._observation(raw), float(reward), terminated, truncated, {"is_success": self._succeeded}
 
-    def _note_reached(self) -> None:
-        """Remember every candidate the TCP came within the success radius of, in order (failure breakdown)."""
-        scene = touch_scene(self.env)
-        if scene is None or int(self.unwrapped.elapsed_steps[0]) < scene.acts_from:
-            return
-        self._reached += [key for key in reached(scene) if key not in self._reached]
-
     def outcome(self, success: bool) -> str:
-        """One of OUTCOMES: success; the right target reached first but not held (still, near, mugs in
-        place); a wrong target reached first; none reached. Tasks without targets: success or failure."""
-        scene = touch_scene(self.env)
-        if success:
-            return "success"
-        if scene is None:
-            return "failure"
-        if not self._reached:
-            return "none reached"
-        return "right target not held" if self._reached[0] == scene.right else "wrong target"
+        """One of OUTCOMES for the episode so far (``experts.Reached``)."""
+        return self._reached.outcome(self.env, success)
 
     def _log_outcome(self, success: bool) -> None:
         line = {"seed": self._seed, "outcome": self.outcome(success), "success": success}

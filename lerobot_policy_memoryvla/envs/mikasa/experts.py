@@ -98,10 +98,31 @@ def expert_action(env: gym.Env, candidate: int | None = None) -> np.ndarray:
     )
 
 
-def reached(scene: TouchScene) -> list[int]:
-    """The candidates within the success radius of the TCP now."""
-    return [
-        key
-        for key, position in scene.candidates.items()
-        if np.linalg.norm(position - scene.tcp) <= scene.radius
-    ]
+class Reached:
+    """The failure breakdown of one episode: the candidates the TCP came within the success radius of once
+    actions act, in the order it first did. ``note(env)`` after each step; ``outcome(env, success)`` at
+    the end."""
+
+    def __init__(self):
+        self.order: list[int] = []
+
+    def note(self, env: gym.Env) -> None:
+        scene = touch_scene(env)
+        if scene is None or int(env.unwrapped.elapsed_steps[0]) < scene.acts_from:
+            return
+        near = [
+            key for key, xyz in scene.candidates.items() if np.linalg.norm(xyz - scene.tcp) <= scene.radius
+        ]
+        self.order += [key for key in near if key not in self.order]
+
+    def outcome(self, env: gym.Env, success: bool) -> str:
+        """success; right target not held (reached first, but not still there or a mug moved); wrong target
+        (reached first); none reached. A task without candidates: success or failure."""
+        scene = touch_scene(env)
+        if success:
+            return "success"
+        if scene is None:
+            return "failure"
+        if not self.order:
+            return "none reached"
+        return "right target not held" if self.order[0] == scene.right else "wrong target"

@@ -41,11 +41,16 @@ PAPER_TASKS = (
     "RememberColor9-VLA-v0",
 )
 LEGACY_TASKS = tuple(task.replace("-VLA-v0", "-v0") for task in PAPER_TASKS)
-# The mug's files as ManiSkill 3.0.1 reads them, under $MS_ASSET_DIR/data/assets/.
-MUG_FILES = (
-    "mani_skill2_ycb/info_pick_v0.json",
-    "mani_skill2_ycb/models/025_mug/textured.obj",
-    "mani_skill2_ycb/models/025_mug/collision.ply",
+# The mug's files as ManiSkill 3.0.1 reads them, under $MS_ASSET_DIR/data/assets/ (the Makefile's MUG_FILES).
+MUG_FILES = tuple(
+    f"mani_skill2_ycb/{name}"
+    for name in (
+        "info_pick_v0.json",
+        "models/025_mug/textured.obj",
+        "models/025_mug/textured.mtl",
+        "models/025_mug/texture_map.jpg",
+        "models/025_mug/collision.ply",
+    )
 )
 
 
