@@ -11,7 +11,8 @@ about running it under LeRobot shape this module:
   the old forwarding (``_forward_public_attributes``); nothing else of the stack is changed.
 * ShellGame* build three YCB mugs (``ycb:025_mug``) that ManiSkill downloads from the hub on first use.
   ``make mikasa`` puts them in ``<venv>/maniskill`` (from ManiSkill's own download, or a folder you give
-  it); ``use_assets_of_venv`` points ``MS_ASSET_DIR`` there when you have not set it.
+  it); ``use_assets_of_venv`` points ``MS_ASSET_DIR`` there when you have not set it (the package's
+  ``__init__`` calls it, before anything can import ManiSkill through this module).
 
 Tasks: every ``*-VLA-v0`` id 1.0.0 registers (97), plus the older ``-v0`` ids of the MemoryVLA paper's five
 tasks (``LEGACY_TASKS``), which 1.0.0 keeps in ``mikasa_robo_suite.rl``. A task of 1.0.0's
@@ -102,8 +103,6 @@ def load_suite() -> dict:
         raise ImportError(f"{PACKAGE} is not installed: run `make mikasa`.") from error
     if version != VERSION:
         raise ImportError(f"{PACKAGE} {version} is installed; this plugin runs {VERSION}: run `make mikasa`.")
-    use_vulkan_driver_of_venv()
-    use_assets_of_venv()
     import baselines.ppo.ppo_memtasks as ppo  # the wheel's second package, home of the observation wrapper
     import mikasa_robo_suite.rl.memory_envs  # noqa: F401  (the older -v0 ids)
     import mikasa_robo_suite.vla.memory_envs  # noqa: F401  (the -VLA-v0 ids)
