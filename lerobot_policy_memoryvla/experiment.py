@@ -250,15 +250,29 @@ class Study:
     def save(self) -> None:
         self._path.write_text(json.dumps(self.results, indent=2) + "\n")
 
-    def dataset(self, env: TaskEnvConfig, episodes: int, seed: int = 0, name: str | None = None) -> Path:
-        """``episodes`` expert demonstrations in ``env`` from ``seed`` (recorded unless already there); the
-        expert's success rate goes to ``results["experts"]``."""
+    def dataset(
+        self,
+        env: TaskEnvConfig,
+        episodes: int,
+        seed: int = 0,
+        name: str | None = None,
+        action_noise: float = 0.0,
+    ) -> Path:
+        """``episodes`` expert demonstrations in ``env`` from ``seed`` (recorded unless already there, with
+        ``record``'s ``action_noise``); the expert's success rate goes to ``results["experts"]``."""
         path = self.output / f"data_{slug(name or env.task)}"
         if not (path / "meta" / "info.json").exists():
             shutil.rmtree(path, ignore_errors=True)  # an interrupted recording
             self.clock.log(f"{env.task}: recording {episodes} expert episodes -> {path}")
-            _, tried = record(env, episodes, path, repo_id=f"local/{path.name}", seed=seed)
-            expert = {"episodes": episodes, "tried": tried, "success": 100 * episodes / tried}
+            _, tried = record(
+                env, episodes, path, repo_id=f"local/{path.name}", seed=seed, action_noise=action_noise
+            )
+            expert = {
+                "episodes": episodes,
+                "tried": tried,
+                "success": 100 * episodes / tried,
+                "action_noise": action_noise,
+            }
             self.results.setdefault("experts", {})[name or env.task] = expert
             self.save()
         return path

@@ -51,7 +51,8 @@ def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
     assert row["episodes"] == 1 and row["train_steps"] == 2 and row["seed"] == 4242424242
     assert row["far seeds"]["episodes"] == 1 and row["far seeds"]["seed"] == 7_000_000
     assert sum(row["outcomes"].values()) == pytest.approx(100.0)  # every episode has one outcome
-    assert results["experts"]["ShellGameTouch-VLA-v0"]["tried"] >= 2
+    expert = results["experts"]["ShellGameTouch-VLA-v0"]
+    assert expert["tried"] >= 2 and expert["action_noise"] == 0.1  # recorded with noise injection (DART)
     table = (tmp_path / "results" / "memory_vs_none.md").read_text()
     assert "| ShellGameTouch-VLA-v0 | no memory |" in table and "88.0%, 33.0%" in table  # the paper's numbers
     assert (tmp_path / "results" / "memory_vs_none.png").stat().st_size > 0

@@ -169,6 +169,30 @@ def test_recorder_writes_a_loadable_deterministic_dataset(tmp_path):
         assert np.array_equal(plain_a[i]["action"].numpy(), reloaded_b[i]["action"].numpy())
 
 
+def test_the_recorder_s_noise_injection_moves_the_env_and_keeps_the_expert_s_labels(tmp_path):
+    """action_noise (DART): the env executes a perturbed action, the dataset keeps the expert's; seeded."""
+    env = MemorySuiteEnv(task="ShellGame", image_size=48)
+    clean, _ = record(env, 1, tmp_path / "clean", seed=5, progress=False)
+    noisy, _ = record(env, 1, tmp_path / "noisy", seed=5, progress=False, action_noise=0.5)
+    again, _ = record(env, 1, tmp_path / "again", seed=5, progress=False, action_noise=0.5)
+
+    def column(dataset, root, key):
+        frames = LeRobotDataset(dataset.repo_id, root=root)
+        return np.stack([frames[i][key].numpy() for i in range(len(frames))])
+
+    clean_state = column(clean, tmp_path / "clean", "observation.state")
+    noisy_state = column(noisy, tmp_path / "noisy", "observation.state")
+    noisy_action = column(noisy, tmp_path / "noisy", "action")
+    assert np.array_equal(noisy_state, column(again, tmp_path / "again", "observation.state"))
+    steps = min(len(clean_state), len(noisy_state))
+    assert not np.allclose(clean_state[:steps], noisy_state[:steps])  # the noise moved the agent
+    # the labels are the expert's: the frozen cue phase records exact zeros, where noise would show
+    frozen = (noisy_action == 0).all(axis=1)
+    assert frozen[0] and np.abs(noisy_action).max() <= 1.0
+    with pytest.raises(ValueError, match="action_noise"):
+        record(env, 1, tmp_path / "bad", progress=False, action_noise=-0.1)
+
+
 def test_the_recorder_stores_each_episode_s_own_instruction(tmp_path):
     """PushButtons draws its instruction (which buttons, in which order) at every reset."""
     env = MemorySuiteEnv(task="PushButtons", image_size=48)

@@ -179,6 +179,23 @@ def test_the_colour_expert_succeeds_on_the_release_scene():
         env.close()
 
 
+def test_the_intercept_expert_pushes_the_rolling_ball_into_the_goal():
+    env = make_mikasa_env("InterceptMedium-VLA-v0")
+    try:
+        env.reset(seed=SEED)
+        sim = env.env.unwrapped
+        start = sim.ball.pose.p[0].numpy().copy()
+        for _ in range(60):
+            _, _, terminated, truncated, info = env.step(env.expert_action())
+            if terminated or truncated:
+                break
+        # the ball left its straight path (+y, x nearly fixed) towards the goal, 0.2 m to its +x side
+        assert info["is_success"] and sim.ball.pose.p[0, 0].item() - start[0] > 0.1
+        assert env.outcome(True) == "success"
+    finally:
+        env.close()
+
+
 def test_the_recorder_writes_the_official_conversion_keys_and_counts_the_tries(tmp_path):
     dataset, tried = record(MikasaEnv(task=TASK), 2, tmp_path / "data", repo_id="local/sgt", progress=False)
     assert dataset.meta.total_episodes == 2 and tried == 2  # the expert does not fail on seeds 0 and 1

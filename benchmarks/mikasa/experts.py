@@ -6,7 +6,7 @@ task's step limit, success at any step (the benchmark's rule). The simulator run
 so the rates are those of the rendered envs the recorder uses, at a fraction of the time. Also prints why
 the failures failed (the failure breakdown of ``--env.type=mikasa``) and the mean steps to success.
 
-    python -m benchmarks.mikasa.experts [--tasks ShellGameTouch-VLA-v0,...] [--episodes 200]
+    python -m benchmarks.mikasa.experts [--tasks ShellGameTouch-VLA-v0,...] [--episodes 200] [--first-seed N]
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from lerobot_policy_memoryvla.envs.mikasa.suite import simulator
 from lerobot_policy_memoryvla.experiment import wilson_interval
 
 FIRST_SEED = 4242424242  # the benchmark's evaluation seed
-TASKS = "ShellGameTouch-VLA-v0,RememberColor3-VLA-v0,RememberColor5-VLA-v0,RememberColor9-VLA-v0"
+TASKS = "ShellGameTouch-VLA-v0,InterceptMedium-VLA-v0,RememberColor3-VLA-v0,RememberColor5-VLA-v0,RememberColor9-VLA-v0"
 
 
 def play(env: gym.Env, seed: int) -> tuple[bool, int | None, str]:
@@ -49,6 +49,9 @@ def main() -> None:
     )
     parser.add_argument("--tasks", default=TASKS)
     parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument(
+        "--first-seed", type=int, default=FIRST_SEED, help="seeds first-seed, first-seed + 1, ..."
+    )
     parser.add_argument("--json", type=Path, default=results_path(__file__), help="where the rows go")
     args = parser.parse_args()
     rows = {}
@@ -57,7 +60,7 @@ def main() -> None:
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         env = simulator(task, obs_mode="state")
         start = time.perf_counter()
-        episodes = [play(env, FIRST_SEED + i) for i in range(args.episodes)]
+        episodes = [play(env, args.first_seed + i) for i in range(args.episodes)]
         seconds = (time.perf_counter() - start) / args.episodes
         env.close()
         wins = sum(ok for ok, _, _ in episodes)
@@ -68,7 +71,7 @@ def main() -> None:
             "success": 100 * wins / args.episodes,
             "interval": [low, high],
             "episodes": args.episodes,
-            "first_seed": FIRST_SEED,
+            "first_seed": args.first_seed,
             "failures": dict(failures),
             "mean steps to success": steps,
         }

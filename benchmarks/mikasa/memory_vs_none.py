@@ -51,6 +51,9 @@ VARIANTS = {
 # steps apart and a burn-in of 3 more (24 steps back: the cue from any step of a 30-step episode), lr 1e-3,
 # no augmentation.
 SETTINGS = TrainSettings(preset="cpu", steps=2000)
+# The demonstrations' noise injection (DART): executed actions get this much Gaussian noise, the recorded
+# ones are the expert's; 0.1 (1 cm per step) keeps the ShellGameTouch expert at 100% (20 of 20 episodes).
+ACTION_NOISE = 0.1
 
 
 def family(task: str) -> str:
@@ -76,11 +79,19 @@ def main() -> None:
         "--variants", default="memory,no memory", help=f"comma-separated, of {list(VARIANTS)}"
     )
     parser.add_argument("--name", default="memory_vs_none", help="results/<name>.{json,md,png}")
+    parser.add_argument(
+        "--action-noise", type=float, default=ACTION_NOISE, help="the recorder's DART noise; 0 = none"
+    )
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         # whole episodes: the demonstrations hold still at the target after the first success
-        dataset = study.dataset(MikasaEnv(task=task, end_on_success=False), args.episodes, seed=RECORD_SEED)
+        dataset = study.dataset(
+            MikasaEnv(task=task, end_on_success=False),
+            args.episodes,
+            seed=RECORD_SEED,
+            action_noise=args.action_noise,
+        )
         for name in [v.strip() for v in args.variants.split(",")]:
             memory_type, overrides = VARIANTS[name]
             settings = replace(

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import av
 import datasets
+import gymnasium as gym
+import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION
 from tqdm import tqdm
@@ -38,13 +40,22 @@ def record(
     seed: int = 0,
     use_videos: bool = True,
     progress: bool = True,
+    action_noise: float = 0.0,
 ) -> tuple[LeRobotDataset, int]:
     """Record ``episodes`` successful episodes of the scripted expert of ``env_config``'s task (one task)
     in the env that config makes, which is the env to evaluate the trained policy in. Episodes use seeds
     ``seed``, ``seed + 1``, ...; failed expert episodes are skipped, so the result is deterministic for a
-    seed. Returns the dataset and the number of episodes tried, whose ratio is the expert's success rate."""
+    seed. Returns the dataset and the number of episodes tried, whose ratio is the expert's success rate.
+
+    ``action_noise`` > 0 records with noise injection (DART, Laskey et al. 2017): the env executes the
+    expert's action plus Gaussian noise of that standard deviation (in action units, clipped to the action
+    space, seeded by the episode's seed) while the dataset keeps the expert's own action. The closed-loop
+    expert corrects the drift, so the demonstrations show how to come back to its path from states a
+    policy's own errors lead to."""
     if len(env_config.task_names) != 1:
         raise ValueError(f"Record one task at a time; env.task is {env_config.task!r}.")
+    if action_noise < 0:
+        raise ValueError(f"action_noise is a standard deviation, >= 0; got {action_noise}.")
     task = env_config.task_names[0]
     env = env_config.make_env(task)
     expert = env.get_wrapper_attr("expert_action")
@@ -66,8 +77,10 @@ def record(
     )
     bar = tqdm(total=episodes, desc=f"Recording {repo_id}", unit="episode", disable=not progress)
     tried = 0
+    space = env.action_space
     while dataset.meta.total_episodes < episodes:
         observation, _ = env.reset(seed=seed + tried)
+        noise = np.random.default_rng(seed + tried)
         tried += 1
         instruction = describe()
         frames, done, info = [], False, {}
@@ -76,7 +89,13 @@ def record(
             frames.append(
                 frame_of(observation, env_config.features_map) | {ACTION: action, "task": instruction}
             )
-            observation, _, terminated, truncated, info = env.step(action)
+            executed = action
+            if action_noise > 0:
+                executed = action + noise.normal(0.0, action_noise, np.shape(action))
+                if isinstance(space, gym.spaces.Box):
+                    executed = np.clip(executed, space.low, space.high)
+                executed = executed.astype(np.asarray(action).dtype)
+            observation, _, terminated, truncated, info = env.step(executed)
             done = terminated or truncated
         if not info.get("is_success"):
             continue

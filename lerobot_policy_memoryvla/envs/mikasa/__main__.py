@@ -35,6 +35,12 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="record to the step limit (the holding still after success included), not to the first success",
     )
+    rec.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="std of the noise added to the executed action, not the recorded one (DART); 0 = none",
+    )
     check = commands.add_parser("check", help="try every Mikasa-Robo task on this machine")
     check.add_argument("--json", default=None, help="also write the report to this file")
     check.add_argument("--smoke", action="store_true", help=f"only {SMOKE_TASK}; exit 1 unless it runs")
@@ -53,7 +59,13 @@ def main(argv: list[str] | None = None) -> None:
         return
     env = MikasaEnv(task=args.task, wrist_camera=args.wrist_camera, end_on_success=not args.whole_episodes)
     dataset, tried = record(
-        env, args.episodes, args.root, args.repo_id, args.seed, use_videos=not args.no_videos
+        env,
+        args.episodes,
+        args.root,
+        args.repo_id,
+        args.seed,
+        use_videos=not args.no_videos,
+        action_noise=args.action_noise,
     )
     print(
         f"Recorded {dataset.meta.total_episodes} episodes ({dataset.meta.total_frames} frames) to {args.root}; "

@@ -7,8 +7,11 @@ reads, both from 1.0.0's simulator state (env row 0).
   and the success radius. The expert stands still until then and moves the TCP straight to a point just
   above the right candidate, slowing down to stop there (success needs the arm static).
 
-InterceptMedium has no expert yet (a pushing controller for the rolling ball is open work: the arm cannot
-reach the ball's starting side, y < -0.55 m, and meeting it head-on knocks it back).
+* InterceptMedium: the ball rolls along +y from y < -0.65 m, further than the arm reaches; the goal lies
+  0.2 m to its +x side. The expert closes the gripper, waits low beside the ball's path at the intercept
+  line ``INTERCEPT_Y`` (the ball passes it), then pushes the ball's side from where the ball will be two
+  steps on, along the line to the goal, and lifts away once the ball is past the goal's x or nearly at its
+  y. Meeting the ball head-on knocks it back; this side push keeps most of its speed.
 
 ``pd_ee_delta_pose`` moves the TCP by at most 0.1 m per step for an action of 1, so an xyz error ``e``
 maps to the action ``e / 0.1``, clipped.
@@ -25,6 +28,14 @@ ACTION_DIM = 7  # dx, dy, dz, droll, dpitch, dyaw, gripper
 STEP_METRES = 0.1  # pd_ee_delta_pose: the TCP displacement of a unit action
 MUG_HOVER = 0.07  # the expert's TCP height above a mug's pose (success: within 0.08 m of it)
 CUBE_HOVER = 0.03  # ... above a cube's centre (success: within 0.05 m of it; 0.025 brushed the cube)
+# InterceptMedium's pusher, tuned by hand on the first evaluation seeds (a push depth of 0.015 or 0.025
+# instead of PUSH_DEPTH lost half the episodes or more): the TCP's height over the table (the ball's centre
+# is at 0.02), the intercept line, the TCP's distance from the ball's centre when it touches (ball radius
+# 0.02 plus the closed fingers' half width and a margin), how far into that the push aims.
+PUSH_HEIGHT = 0.025
+INTERCEPT_Y = -0.35
+PUSH_REACH = 0.045
+PUSH_DEPTH = 0.02
 
 
 @dataclass(frozen=True)
@@ -87,14 +98,42 @@ def touch_action(scene: TouchScene, step: int, candidate: int | None = None) -> 
     return _towards(scene.tcp, goal)
 
 
+def intercept_action(env: gym.Env) -> np.ndarray:
+    """InterceptMedium: wait beside the ball's path, push it towards the goal, lift away (module doc)."""
+    sim = env.unwrapped
+    dt = float(sim.control_timestep)
+    tcp = sim.agent.tcp.pose.p[0].numpy().astype(np.float64)
+    ball = sim.ball.pose.p[0].numpy().astype(np.float64)
+    velocity = sim.ball.linear_velocity[0].numpy().astype(np.float64)
+    target = sim.goal_region.pose.p[0].numpy().astype(np.float64)
+    speed_y = max(velocity[1], 0.1)  # the ball rolls along +y
+    if (target[1] - ball[1]) / speed_y < 0.15 or ball[0] > target[0] - 0.03:  # on its way: lift away
+        goal = np.array([tcp[0] - 0.05, tcp[1], 0.2])
+    elif ball[1] < INTERCEPT_Y - 0.06:  # not there yet: wait beside where it will cross the line
+        crossing_x = ball[0] + velocity[0] * (INTERCEPT_Y - ball[1]) / speed_y
+        goal = np.array([crossing_x - PUSH_REACH - 0.03, INTERCEPT_Y, PUSH_HEIGHT])
+        if np.linalg.norm(goal[:2] - tcp[:2]) > 0.06:  # travel above the table, come down near the line
+            goal[2] += 0.08
+    else:  # push along the line from the ball's next position to the goal
+        ahead = ball + 2 * dt * velocity
+        line = (target[:2] - ahead[:2]) / np.linalg.norm(target[:2] - ahead[:2])
+        goal = np.array([*(ahead[:2] - (PUSH_REACH - PUSH_DEPTH) * line), PUSH_HEIGHT])
+    action = _towards(tcp, goal)
+    action[6] = -1.0  # gripper closed: a compact pusher
+    return action
+
+
 def expert_action(env: gym.Env, candidate: int | None = None) -> np.ndarray:
     """The scripted expert's action for the env's current state (``candidate``: touch that one instead of
     the right one, for tests and probes)."""
     scene = touch_scene(env)
     if scene is not None:
         return touch_action(scene, int(env.unwrapped.elapsed_steps[0]), candidate)
+    if env.unwrapped.spec.id.startswith("InterceptMedium-"):
+        return intercept_action(env)
     raise NotImplementedError(
-        f"No scripted expert for {env.unwrapped.spec.id}: only ShellGameTouch and RememberColor3/5/9."
+        f"No scripted expert for {env.unwrapped.spec.id}: only ShellGameTouch, InterceptMedium and "
+        "RememberColor3/5/9."
     )
 
 
