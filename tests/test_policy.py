@@ -113,7 +113,11 @@ def test_rows_of_a_batch_are_independent():
                 noise = noise_for(policy, 2, calls)[row : row + 1] if empty else None
                 calls += int(empty)
                 actions.append(policy.select_action(batch, noise=noise))
-        torch.testing.assert_close(torch.stack(actions, 1), together[row : row + 1], atol=1e-5, rtol=1e-4)
+        # A batch of 1 and one of 2 take other BLAS kernels: float32 rounding that the 10 DDIM steps with
+        # guidance amplify to ~1e-4 on some CPUs (8e-5 on an AMD EPYC). Rows that leaked into each other
+        # would differ by the rows' own difference, O(1) here.
+        torch.testing.assert_close(torch.stack(actions, 1), together[row : row + 1], atol=1e-3, rtol=1e-3)
+    assert (together[0] - together[1]).abs().max() > 0.1  # the rows differ, so the check above has teeth
 
 
 def test_reset_of_chosen_rows():

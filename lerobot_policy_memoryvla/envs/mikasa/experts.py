@@ -28,10 +28,10 @@ ACTION_DIM = 7  # dx, dy, dz, droll, dpitch, dyaw, gripper
 STEP_METRES = 0.1  # pd_ee_delta_pose: the TCP displacement of a unit action
 MUG_HOVER = 0.07  # the expert's TCP height above a mug's pose (success: within 0.08 m of it)
 CUBE_HOVER = 0.03  # ... above a cube's centre (success: within 0.05 m of it; 0.025 brushed the cube)
-# InterceptMedium's pusher, tuned by hand on the first evaluation seeds (a push depth of 0.015 or 0.025
-# instead of PUSH_DEPTH lost half the episodes or more): the TCP's height over the table (the ball's centre
-# is at 0.02), the intercept line, the TCP's distance from the ball's centre when it touches (ball radius
-# 0.02 plus the closed fingers' half width and a margin), how far into that the push aims.
+# InterceptMedium's pusher, tuned by hand on the first evaluation seeds (a push depth of 0.025 or 0.015
+# instead of PUSH_DEPTH lost a quarter or a half of the episodes): the TCP's height over the table (the
+# ball's centre is at 0.02), the intercept line, the TCP's distance from the ball's centre when it touches
+# (ball radius 0.02 plus the closed fingers' half width and a margin), how far into that the push aims.
 PUSH_HEIGHT = 0.025
 INTERCEPT_Y = -0.35
 PUSH_REACH = 0.045
