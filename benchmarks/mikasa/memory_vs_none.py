@@ -52,7 +52,8 @@ VARIANTS = {
 # no augmentation.
 SETTINGS = TrainSettings(preset="cpu", steps=2000)
 # The demonstrations' noise injection (DART): executed actions get this much Gaussian noise, the recorded
-# ones are the expert's; 0.1 (1 cm per step) keeps the ShellGameTouch expert at 100% (20 of 20 episodes).
+# ones are the expert's; at 0.1 (about 1 cm per step) the ShellGameTouch expert succeeded in 200 of the 203
+# episodes tried from seed 0 (results/memory_vs_none.json, "experts").
 ACTION_NOISE = 0.1
 
 
