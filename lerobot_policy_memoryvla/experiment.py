@@ -248,7 +248,13 @@ class Study:
         self.results: dict = json.loads(self._path.read_text()) if self._path.exists() else {}
 
     def save(self) -> None:
-        self._path.write_text(json.dumps(self.results, indent=2) + "\n")
+        """Write the results, keeping what another process on the same ``output`` (a variant trained side by
+        side) saved since this one started: the file on disk is merged under ours, key by key."""
+        on_disk = json.loads(self._path.read_text()) if self._path.exists() else {}
+        self.results = _merged(on_disk, self.results)
+        partial = self._path.with_suffix(".json.partial")
+        partial.write_text(json.dumps(self.results, indent=2) + "\n")
+        partial.replace(self._path)  # atomic: a side-by-side process never reads half a file
 
     def dataset(
         self,
@@ -305,6 +311,15 @@ class Study:
         if plot is not None:
             plot(stem.with_suffix(".png"))
         print("\n" + table + f"\n\nwrote {stem}.md, .json" + (", .png" if plot else ""))
+
+
+def _merged(base: dict, update: dict) -> dict:
+    """``base`` with ``update`` written over it, nested dicts merged rather than replaced."""
+    merged = dict(base)
+    for key, value in update.items():
+        both_dicts = isinstance(value, dict) and isinstance(merged.get(key), dict)
+        merged[key] = _merged(merged[key], value) if both_dicts else value
+    return merged
 
 
 def interval_cell(result: dict) -> str:

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from helpers import run
+from lerobot_policy_memoryvla.experiment import Study
 
 ROOT = Path(__file__).parents[1]
 
@@ -16,6 +17,20 @@ ROOT = Path(__file__).parents[1]
 def benchmark(module: str, *args: str) -> subprocess.CompletedProcess:
     """``python -m benchmarks.<module> ARGS`` from the repository root, as the benchmarks' READMEs run them."""
     return run(sys.executable, "-m", f"benchmarks.{module}", *args, cwd=ROOT)
+
+
+def test_studies_side_by_side_on_one_output_keep_each_others_results(tmp_path):
+    # two processes, one variant each, as the Mikasa README runs them: each loaded the file before the
+    # other saved, and the last save must not drop the other's variant
+    memory, no_memory = (Study(tmp_path / "work", tmp_path / "results", "x") for _ in range(2))
+    memory.variant("task", "memory", run=lambda: {"success": 10.0})
+    no_memory.variant("task", "no memory", run=lambda: {"success": 20.0, "seed": 1})
+    memory.variant("other task", "memory", run=lambda: {"success": 30.0})
+    reloaded = Study(tmp_path / "work", tmp_path / "results", "x").results
+    assert reloaded == {
+        "task": {"memory": {"success": 10.0}, "no memory": {"success": 20.0, "seed": 1}},
+        "other task": {"memory": {"success": 30.0}},
+    }
 
 
 @pytest.mark.slow

@@ -1,5 +1,7 @@
 """The CPU memory-task suite: experts, chance-level history-blind play, determinism, LeRobot integration."""
 
+import os
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -151,9 +153,12 @@ def test_env_config_makes_vector_envs_with_task_descriptions():
 
 
 def test_recorder_writes_a_loadable_deterministic_dataset(tmp_path):
+    policy = os.sched_getscheduler(0)
     a, _ = record(MemorySuiteEnv(task="ShellGame", image_size=48), 3, tmp_path / "a", seed=5, progress=False)
     b, _ = record(MemorySuiteEnv(task="ShellGame", image_size=48), 3, tmp_path / "b", seed=5, progress=False)
     assert a.meta.total_episodes == 3 and a.meta.fps == 10
+    # the AV1 encoder makes the thread real-time where it may (as root); a later lerobot-train would inherit it
+    assert os.sched_getscheduler(0) == policy
     dataset = LeRobotDataset(
         a.repo_id,
         root=tmp_path / "a",

@@ -163,9 +163,10 @@ def percent(value: float | None) -> str:
 
 def table(results: dict, experts: dict) -> str:
     lines = [
-        "| task | variant | success (95% interval) | episodes (official 50 first) | right target, not held "
-        "| wrong target | none reached | far seeds: success | chance | expert | paper: MemoryVLA, pi0 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| task | variant | success (95% interval) | episodes (official 50 first) | training steps "
+        "| right target, not held | wrong target | none reached | far seeds: success | chance | expert "
+        "| paper: MemoryVLA, pi0 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, row in results.items():
         for name in VARIANTS:
@@ -181,9 +182,12 @@ def table(results: dict, experts: dict) -> str:
             )
             expert = experts.get(task)
             memory_vla, pi0 = PAPER.get(family(task), (None, None))
+            # a task without candidates to reach (InterceptMedium) has no breakdown, only success or failure
+            keys = ("right target not held", "wrong target", "none reached")
+            breakdown = " | ".join("-" if chance(task) is None else f"{o[key]:.1f}%" for key in keys)
             lines.append(
                 f"| {task} | {name} | {r['success']:.1f}% [{low:.1f}, {high:.1f}] | {r['episodes']} | "
-                f"{o['right target not held']:.1f}% | {o['wrong target']:.1f}% | {o['none reached']:.1f}% | "
+                f"{r['train_steps']:,} | {breakdown} | "
                 f"{far_cell} | {percent(chance(task))} | {percent(expert and expert['success'])} | "
                 f"{percent(memory_vla)}, {percent(pi0)} |"
             )

@@ -3,6 +3,7 @@ the plugin (the memory suite, Mikasa-Robo)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -30,6 +31,22 @@ def frame_of(observation: dict, features_map: dict[str, str]) -> dict:
             value = value[part]
         frame[dataset_key] = value
     return frame
+
+
+@contextlib.contextmanager
+def scheduling_kept():
+    """Restore the calling thread's CPU scheduling policy on exit. LeRobot's AV1 encoder (SVT-AV1) switches
+    the thread that encodes to real-time SCHED_FIFO wherever it is allowed to (as root); left so, every
+    process started afterwards (lerobot-train after recording, in the benchmarks) inherits it and starves
+    the processes beside it."""
+    if not hasattr(os, "sched_getscheduler"):  # not Linux: nothing to keep
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, param)
 
 
 def record(
@@ -101,9 +118,11 @@ def record(
             continue
         for frame in frames:
             dataset.add_frame(frame)
-        dataset.save_episode()
+        with scheduling_kept():  # the episode's videos are encoded here
+            dataset.save_episode()
         bar.update(1)
     bar.close()
     env.close()
-    dataset.finalize()
+    with scheduling_kept():
+        dataset.finalize()
     return dataset, tried
