@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from lerobot_policy_memoryvla import MemoryVLAConfig, MemoryVLAPolicy, make_memoryvla_pre_post_processors
+from lerobot_policy_memoryvla.envs.recording import scheduling_kept
 
 IMAGE_KEY = "observation.image"
 
@@ -149,8 +150,10 @@ def write_dataset(
                     "task": f"Put the block in bowl {episode}",
                 }
             )
-        dataset.save_episode()
-    dataset.finalize()
+        with scheduling_kept():  # else the AV1 encoder leaves pytest, and the trainings it starts, real-time
+            dataset.save_episode()
+    with scheduling_kept():
+        dataset.finalize()
     return dataset
 
 
