@@ -55,6 +55,8 @@ def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
     args += [
         "--variants",
         "no memory",
+        "--camera",
+        "wrist",
         "--output",
         str(tmp_path / "work"),
         "--results",
@@ -62,12 +64,16 @@ def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
     ]
     benchmark("mikasa.memory_vs_none", *args)
     results = json.loads((tmp_path / "results" / "memory_vs_none.json").read_text())
-    row = results["ShellGameTouch-VLA-v0"]["no memory"]
+    row = results["ShellGameTouch-VLA-v0, wrist camera"]["no memory"]
+    run = tmp_path / "work" / "train_shellgametouch_vla_v0_wrist_camera_no_memory"
+    config = json.loads((run / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert config["image_key"] == "observation.images.wrist"  # the policy reads the hand camera
     assert row["episodes"] == 1 and row["train_steps"] == 2 and row["seed"] == 4242424242
     assert row["far seeds"]["episodes"] == 1 and row["far seeds"]["seed"] == 7_000_000
     assert sum(row["outcomes"].values()) == pytest.approx(100.0)  # every episode has one outcome
-    expert = results["experts"]["ShellGameTouch-VLA-v0"]
+    assert sum(group["episodes"] for group in row["by cue length"].values()) == 1  # split by the cue's length
+    expert = results["experts"]["ShellGameTouch-VLA-v0, wrist camera"]
     assert expert["tried"] >= 2 and expert["action_noise"] == 0.1  # recorded with noise injection (DART)
     table = (tmp_path / "results" / "memory_vs_none.md").read_text()
-    assert "| ShellGameTouch-VLA-v0 | no memory |" in table and "88.0%, 33.0%" in table  # the paper's numbers
+    assert "| ShellGameTouch-VLA-v0, wrist camera | no memory |" in table and "88.0%, 33.0%" in table
     assert (tmp_path / "results" / "memory_vs_none.png").stat().st_size > 0

@@ -139,6 +139,7 @@ def test_the_expert_succeeds_and_the_episode_ends_there(env, tmp_path):
         env.outcome_log = None
     lines = [json.loads(line) for line in (tmp_path / "outcomes.jsonl").read_text().splitlines()]
     assert [(line["seed"], line["outcome"]) for line in lines] == [(SEED, "success"), (SEED + 1, "success")]
+    assert all(1 <= line["acts_from"] <= 5 for line in lines)  # actions act once the 1-5 step cue is over
 
 
 def test_without_ending_at_success_the_episode_runs_to_the_step_limit_and_stays_a_success():

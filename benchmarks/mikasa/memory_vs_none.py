@@ -13,7 +13,7 @@ results/<name>.{json,md,png}. Resumable: a dataset, checkpoint or evaluation alr
 reused, so two processes (``--variants memory`` and ``--variants "no memory"``, ``--threads 1``) can train
 side by side before a last run with both writes the table.
 
-    python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--output outputs/mikasa]
+    python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--camera wrist] [--output outputs/mikasa]
 
 Needs ``make mikasa``. Not part of CI: tens of minutes of training per variant on a 2-core CPU.
 """
@@ -24,6 +24,8 @@ import json
 from collections import Counter
 from dataclasses import replace
 from pathlib import Path
+
+from lerobot.utils.constants import OBS_IMAGES
 
 from benchmarks.harness import study_parser
 from lerobot_policy_memoryvla.envs import MikasaEnv
@@ -55,10 +57,19 @@ SETTINGS = TrainSettings(preset="cpu", steps=2000)
 # ones are the expert's; at 0.1 (about 1 cm per step) the ShellGameTouch expert succeeded in 200 of the 203
 # episodes tried from seed 0 (results/memory_vs_none.json, "experts").
 ACTION_NOISE = 0.1
+# --camera: the camera the policy reads. "top" is the paper's single third-person view (the base camera);
+# "wrist" is the hand camera, in which ShellGameTouch's mugs are about 40 px wide at 128 px instead of 8
+# (not the paper's input: a CPU-scale choice, its rows are named so).
+CAMERAS = ("top", "wrist")
 
 
 def family(task: str) -> str:
     return task.split("-")[0]
+
+
+def row_key(task: str, camera: str) -> str:
+    """The table's row (and dataset, checkpoint) name of ``task`` seen through ``camera``."""
+    return task if camera == "top" else f"{task}, {camera} camera"
 
 
 def chance(task: str) -> float | None:
@@ -79,18 +90,25 @@ def main() -> None:
     parser.add_argument(
         "--variants", default="memory,no memory", help=f"comma-separated, of {list(VARIANTS)}"
     )
+    parser.add_argument(
+        "--camera", default="top", choices=CAMERAS, help="the camera the policy reads (top: the paper's)"
+    )
     parser.add_argument("--name", default="memory_vs_none", help="results/<name>.{json,md,png}")
     parser.add_argument(
         "--action-noise", type=float, default=ACTION_NOISE, help="the recorder's DART noise; 0 = none"
     )
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
+    wrist = args.camera == "wrist"
+    camera_override = {"image_key": f"{OBS_IMAGES}.{args.camera}"} if wrist else {}
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
+        key = row_key(task, args.camera)
         # whole episodes: the demonstrations hold still at the target after the first success
         dataset = study.dataset(
-            MikasaEnv(task=task, end_on_success=False),
+            MikasaEnv(task=task, end_on_success=False, wrist_camera=wrist),
             args.episodes,
             seed=RECORD_SEED,
+            name=key,
             action_noise=args.action_noise,
         )
         for name in [v.strip() for v in args.variants.split(",")]:
@@ -99,11 +117,11 @@ def main() -> None:
                 SETTINGS,
                 steps=args.steps,
                 threads=args.threads,
-                policy_overrides={**SETTINGS.policy_overrides, **overrides},
+                policy_overrides={**SETTINGS.policy_overrides, **camera_override, **overrides},
             ).with_memory_type(memory_type)
 
-            def run(task=task, name=name, settings=settings, dataset=dataset) -> dict:
-                checkpoint = study.checkpoint(dataset, f"{task} {name}", settings)
+            def run(task=task, key=key, name=name, settings=settings, dataset=dataset) -> dict:
+                checkpoint = study.checkpoint(dataset, f"{key} {name}", settings)
                 tag = checkpoint.parents[2].name.removeprefix("train_")
                 row = evaluate_outcomes(
                     checkpoint,
@@ -113,6 +131,7 @@ def main() -> None:
                     EVAL_SEED,
                     study.clock,
                     args.threads,
+                    wrist,
                 )
                 if args.far_seed_episodes:
                     row["far seeds"] = evaluate_outcomes(
@@ -123,12 +142,13 @@ def main() -> None:
                         FAR_SEED,
                         study.clock,
                         args.threads,
+                        wrist,
                     )
                 # a reused checkpoint may come from a run with other --steps: read what it was trained for
                 row["train_steps"] = json.loads((checkpoint / "train_config.json").read_text())["steps"]
                 return row
 
-            study.variant(task, name, run=run)
+            study.variant(key, name, run=run)
     tasks = {task: row for task, row in study.results.items() if task != "experts"}
     groups = {task: {name: row[name] for name in VARIANTS if name in row} for task, row in tasks.items()}
     experts = study.results.get("experts", {})
@@ -138,22 +158,49 @@ def main() -> None:
 
 
 def evaluate_outcomes(
-    checkpoint: Path, task: str, output: Path, episodes: int, seed: int, clock: Clock, threads: int | None
+    checkpoint: Path,
+    task: str,
+    output: Path,
+    episodes: int,
+    seed: int,
+    clock: Clock,
+    threads: int | None,
+    wrist_camera: bool = False,
 ) -> dict:
     """lerobot-eval of ``checkpoint`` on ``episodes`` episodes from ``seed`` (reused when already there):
-    success with its interval and the outcome shares."""
+    success with its interval and the outcome shares (``wrist_camera``: the env also renders the hand
+    camera, for a policy that reads it)."""
     outcome_log = output.parent / f"{output.name}_outcomes.jsonl"
     if not (output / "eval_info.json").exists():
         clock.log(f"{task}: evaluating {checkpoint.parents[2].name} on {episodes} episodes from seed {seed}")
         outcome_log.unlink(missing_ok=True)
-        env = MikasaEnv(task=task, outcome_log=str(outcome_log))
+        env = MikasaEnv(task=task, wrist_camera=wrist_camera, outcome_log=str(outcome_log))
         evaluate(checkpoint, env, output, clock, episodes, seed=seed, threads=threads)
     overall = json.loads((output / "eval_info.json").read_text())["overall"]
-    outcomes = Counter(json.loads(line)["outcome"] for line in outcome_log.read_text().splitlines())
+    lines = [json.loads(line) for line in outcome_log.read_text().splitlines()]
+    outcomes = Counter(line["outcome"] for line in lines)
     return {
         **pooled([overall]),
         "seed": seed,
         "outcomes": {key: 100 * outcomes[key] / overall["n_episodes"] for key in [*OUTCOMES, "failure"]},
+        "by cue length": by_cue_length(lines),
+    }
+
+
+def by_cue_length(lines: list[dict]) -> dict:
+    """Success split by whether the first model call (at step 0, where the cue is in view) already acts:
+    its ``n_action_steps`` actions reach past the cue when actions act from an earlier step, so a policy
+    without memory can start towards the target it sees. Empty for a task without targets to touch."""
+    first_call = SETTINGS.n_action_steps
+    touch = [line for line in lines if line.get("acts_from") is not None]
+    groups = {
+        "first call acts": [line for line in touch if line["acts_from"] < first_call],
+        "first call all no-op": [line for line in touch if line["acts_from"] >= first_call],
+    }
+    return {
+        name: {"episodes": len(group), "success": 100 * sum(line["success"] for line in group) / len(group)}
+        for name, group in groups.items()
+        if group
     }
 
 

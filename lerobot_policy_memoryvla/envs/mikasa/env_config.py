@@ -27,7 +27,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from ..common import TaskEnvConfig
-from .experts import Reached, expert_action
+from .experts import Reached, expert_action, touch_scene
 from .suite import instruction, official_env, task_ids
 
 IMAGE_SIZE = 128  # both Mikasa-Robo cameras render 128 x 128
@@ -112,7 +112,9 @@ class LeRobotMikasa(gym.Wrapper):
         return self._reached.outcome(self.env, success)
 
     def _log_outcome(self, success: bool) -> None:
+        scene = touch_scene(self.env)  # acts_from: the step from which actions act (touch tasks)
         line = {"seed": self._seed, "outcome": self.outcome(success), "success": success}
+        line["acts_from"] = None if scene is None else scene.acts_from
         with open(self.outcome_log, "a") as file:
             file.write(json.dumps(line) + "\n")
 
@@ -149,7 +151,8 @@ class MikasaEnv(TaskEnvConfig):
         as the benchmark's, which runs to the step limit). False records whole episodes, the holding still
         after success included.
     outcome_log: a file to which every finished episode appends one JSON line (seed, outcome: success /
-        right target not held / wrong target / none reached), for the failure breakdown.
+        right target not held / wrong target / none reached; acts_from: the first step at which actions
+        act, after the cue, for tasks with targets to touch), for the failure breakdown.
     """
 
     state_names: ClassVar = STATE_NAMES
