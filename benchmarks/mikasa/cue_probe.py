@@ -94,7 +94,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=results_path(__file__), help="where the scores go")
     args = parser.parse_args()
     policy, pre, post = load_checkpoint(args.checkpoint)
-    env = make_mikasa_env(args.task)
+    env = make_mikasa_env(args.task, wrist_camera=True)  # both cameras: the policy reads its image_key
     features: dict[str, dict[str, list]] = {"cue frame": {}, "first call once actions act": {}}
     target = []
     for seed in range(args.first_seed, args.first_seed + args.episodes):

@@ -57,9 +57,9 @@ SETTINGS = TrainSettings(preset="cpu", steps=2000)
 # ones are the expert's; at 0.1 (about 1 cm per step) the ShellGameTouch expert succeeded in 200 of the 203
 # episodes tried from seed 0 (results/memory_vs_none.json, "experts").
 ACTION_NOISE = 0.1
-# --camera: the camera the policy reads. "top" is the paper's single third-person view (the base camera);
-# "wrist" is the hand camera, in which ShellGameTouch's mugs are about 40 px wide at 128 px instead of 8
-# (not the paper's input: a CPU-scale choice, its rows are named so).
+# --camera: the camera the policy reads. "top" is the paper's single third-person view (the base camera,
+# which sees the mugs small, at the far side of the table); "wrist" is the hand camera, which looks down on
+# them from close by (not the paper's input: a CPU-scale choice, and its rows are named so).
 CAMERAS = ("top", "wrist")
 
 

@@ -102,7 +102,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=results_path(__file__), help="where the rows go")
     args = parser.parse_args()
     policy, pre, post = load_checkpoint(args.checkpoint)
-    env = make_mikasa_env(args.task)
+    env = make_mikasa_env(args.task, wrist_camera=True)  # both cameras: the policy reads its image_key
     torch.manual_seed(0)
     rows = [episode(policy, pre, post, env, args.first_seed + i) for i in range(args.episodes)]
     env.close()
