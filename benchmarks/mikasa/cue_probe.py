@@ -6,9 +6,11 @@ cue's colour):
 
 * the cue frame, encoded by the checkpoint's VLM exactly as at inference: is the answer in the cognitive
   token and in the perceptual tokens, i.e. in what the bank stores?
-* the first model call once actions act (the mugs down, the cubes shown, the arm not moved yet), reached by
-  rolling the policy out with ``select_action`` as lerobot-eval does: the current tokens cannot tell the
-  target, so the answer in the *fused* tokens can only come from what retrieval read from the bank.
+* the first model call once actions act (the mugs down, the cubes shown), reached by rolling the policy out
+  with ``select_action`` as lerobot-eval does. The current frame no longer shows the target, so what the
+  *fused* tokens hold beyond the current ones comes from what retrieval read from the bank. One caveat: when
+  the cue ends inside an earlier call's action chunk, that call (which saw the cue) has already moved the
+  arm, and the current frame shows where it went; compare fused with current, not with chance.
 
 High on the cue frame and at chance after fusion means the cue is stored but not retrieved.
 
