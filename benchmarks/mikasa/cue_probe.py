@@ -12,7 +12,7 @@ cue's colour):
   the cue ends inside an earlier call's action chunk, that call (which saw the cue) has already moved the
   arm, and the current frame shows where it went; compare fused with current, not with chance.
 
-High on the cue frame and at chance after fusion means the cue is stored but not retrieved.
+High on the cue frame and no higher after fusion than before it means the cue is stored but not retrieved.
 
     python -m benchmarks.mikasa.cue_probe CHECKPOINT [--task ShellGameTouch-VLA-v0] [--episodes 120]
         [--first-seed 5000]
