@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from helpers import run
-from lerobot_policy_memoryvla.experiment import Study
+from lerobot_policy_memoryvla.experiment import Study, bar_plot
 
 ROOT = Path(__file__).parents[1]
 
@@ -31,6 +31,29 @@ def test_studies_side_by_side_on_one_output_keep_each_others_results(tmp_path):
         "task": {"memory": {"success": 10.0}, "no memory": {"success": 20.0, "seed": 1}},
         "other task": {"memory": {"success": 30.0}},
     }
+
+
+def test_the_bar_plot_names_a_variant_missing_from_the_first_group(tmp_path, monkeypatch):
+    # the Mikasa table's third variant exists only in a later task's group, and InterceptMedium has no
+    # chance level: the legend must still name every variant and the chance line once
+    import matplotlib.figure
+
+    legends = []
+    savefig = matplotlib.figure.Figure.savefig
+
+    def record_legend(figure, *args, **kwargs):
+        legends.append([text.get_text() for text in figure.axes[0].get_legend().get_texts()])
+        return savefig(figure, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", record_legend)
+    result = {"success": 10.0, "interval": [5.0, 20.0]}
+    groups = {
+        "no chance": {"memory": result, "no memory": result},
+        "later": {"memory": result, "no memory": result, "memory + entry gradient": result},
+    }
+    bar_plot(groups, {"no chance": None, "later": 100 / 3}, tmp_path / "plot.png")
+    assert (tmp_path / "plot.png").stat().st_size > 0
+    assert sorted(legends[0]) == sorted(["memory", "no memory", "memory + entry gradient", "chance"])
 
 
 @pytest.mark.slow
