@@ -341,28 +341,27 @@ def bar_plot(
     variants = list(dict.fromkeys(name for group in groups.values() for name in group))
     width = 0.8 / len(variants)
     fig, ax = plt.subplots(figsize=(2.4 + (0.9 + 0.7 * len(variants)) * len(groups), 3.8))
-    # each legend entry is labelled on its first bar or line: a variant or a chance level may be missing
-    # from the first groups
     for i, name in enumerate(variants):
-        labelled = False
         for j, results in enumerate(groups.values()):
             if name not in results:
                 continue
             rate, (low, high) = results[name]["success"], results[name]["interval"]
             x = j + (i - (len(variants) - 1) / 2) * width
-            ax.bar(x, rate, width, color=f"C{i}", label=None if labelled else name)
+            ax.bar(x, rate, width, color=f"C{i}", label=name)
             ax.errorbar(x, rate, yerr=[[rate - low], [high - rate]], color="black", capsize=3)
             ax.text(x, high + 2, f"{rate:.0f}%", ha="center", fontsize=8)
-            labelled = True
-    levels = [(j, chance.get(group)) for j, group in enumerate(groups)]
-    for k, (j, level) in enumerate([(j, level) for j, level in levels if level is not None]):
-        ax.hlines(level, j - 0.45, j + 0.45, colors="black", linestyles="--", label=None if k else "chance")
+    for j, group in enumerate(groups):
+        if chance.get(group) is not None:  # a task without candidates has no chance level
+            ax.hlines(chance[group], j - 0.45, j + 0.45, colors="black", linestyles="--", label="chance")
     ax.set_xticks(range(len(groups)), list(groups))
     ax.set_ylabel("success rate (%), 95% interval")
     ax.set_ylim(0, 115)
     if title:
         ax.set_title(title, fontsize=10)
-    ax.legend(loc="upper right", fontsize=8)
+    # every bar and line is labelled (a variant may be missing from the first groups): one entry per label
+    handles, labels = ax.get_legend_handles_labels()
+    entries = dict(zip(labels, handles, strict=True))
+    ax.legend(entries.values(), entries.keys(), loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
