@@ -332,7 +332,7 @@ def bar_plot(
     groups: dict[str, dict[str, dict]], chance: dict[str, float], path: Path, title: str = ""
 ) -> None:
     """Success rates with their 95% intervals: one group of bars per key of ``groups`` ({group: {variant:
-    pooled result}}), the group's chance level dashed."""
+    pooled result}}), the group's chance level dashed (none drawn where it is None)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -351,8 +351,8 @@ def bar_plot(
             ax.errorbar(x, rate, yerr=[[rate - low], [high - rate]], color="black", capsize=3)
             ax.text(x, high + 2, f"{rate:.0f}%", ha="center", fontsize=8)
     for j, group in enumerate(groups):
-        if chance.get(group) is not None:  # a task without candidates has no chance level
-            ax.hlines(chance[group], j - 0.45, j + 0.45, colors="black", linestyles="--", label="chance")
+        if (level := chance.get(group)) is not None:  # a task without candidates has no chance level
+            ax.hlines(level, j - 0.45, j + 0.45, colors="black", linestyles="--", label="chance")
     ax.set_xticks(range(len(groups)), list(groups))
     ax.set_ylabel("success rate (%), 95% interval")
     ax.set_ylim(0, 115)
