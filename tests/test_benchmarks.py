@@ -80,6 +80,8 @@ def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
         "no memory",
         "--camera",
         "wrist",
+        "--vision-lr",
+        "1e-4",
         "--output",
         str(tmp_path / "work"),
         "--results",
@@ -87,10 +89,12 @@ def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
     ]
     benchmark("mikasa.memory_vs_none", *args)
     results = json.loads((tmp_path / "results" / "memory_vs_none.json").read_text())
-    row = results["ShellGameTouch-VLA-v0, wrist camera"]["no memory"]
-    run = tmp_path / "work" / "train_shellgametouch_vla_v0_wrist_camera_no_memory"
+    row = results["ShellGameTouch-VLA-v0, wrist camera, vision lr 0.0001"]["no memory"]
+    run = tmp_path / "work" / "train_shellgametouch_vla_v0_wrist_camera_vision_lr_0_0001_no_memory"
     config = json.loads((run / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
     assert config["image_key"] == "observation.images.wrist"  # the policy reads the hand camera
+    assert config["vision_lr"] == 1e-4 and config["optimizer_lr"] == 1e-3  # only the backbones slower
+    assert (tmp_path / "work" / "data_shellgametouch_vla_v0_wrist_camera").is_dir()  # one dataset per camera
     assert row["episodes"] == 1 and row["train_steps"] == 2 and row["seed"] == 4242424242
     assert row["far seeds"]["episodes"] == 1 and row["far seeds"]["seed"] == 7_000_000
     assert sum(row["outcomes"].values()) == pytest.approx(100.0)  # every episode has one outcome
@@ -98,5 +102,7 @@ def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
     expert = results["experts"]["ShellGameTouch-VLA-v0, wrist camera"]
     assert expert["tried"] >= 2 and expert["action_noise"] == 0.1  # recorded with noise injection (DART)
     table = (tmp_path / "results" / "memory_vs_none.md").read_text()
-    assert "| ShellGameTouch-VLA-v0, wrist camera | no memory |" in table and "88.0%, 33.0%" in table
+    row_line = next(line for line in table.splitlines() if "| no memory |" in line)
+    assert row_line.startswith("| ShellGameTouch-VLA-v0, wrist camera, vision lr 0.0001 | no memory |")
+    assert f"| {expert['success']:.1f}% |" in row_line and "88.0%, 33.0%" in row_line  # the dataset's expert
     assert (tmp_path / "results" / "memory_vs_none.png").stat().st_size > 0

@@ -11,9 +11,11 @@ chance, the expert's rate, the paper's MemoryVLA and pi0 numbers, and the failur
 target reached first but not held / a wrong target reached first / none reached). Writes
 results/<name>.{json,md,png}. Resumable: a dataset, checkpoint or evaluation already in ``--output`` is
 reused, so two processes (``--variants memory`` and ``--variants "no memory"``, ``--threads 1``) can train
-side by side before a last run with both writes the table.
+side by side before a last run with both writes the table. ``--vision-lr`` trains the vision backbones at
+their own lr (``--policy.vision_lr``) on the same demonstrations, in rows of their own.
 
-    python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--camera wrist] [--output outputs/mikasa]
+    python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--camera wrist]
+        [--vision-lr 1e-4] [--output outputs/mikasa]
 
 Needs ``make mikasa``. Not part of CI: tens of minutes of training per variant on a 2-core CPU.
 """
@@ -61,15 +63,23 @@ ACTION_NOISE = 0.1
 # which sees the mugs small, at the far side of the table); "wrist" is the hand camera, which looks down on
 # them from close by (not the paper's input: a CPU-scale choice, and its rows are named so).
 CAMERAS = ("top", "wrist")
+VISION_LR_ROW = ", vision lr "  # the row name's suffix of --vision-lr
 
 
 def family(task: str) -> str:
     return task.split("-")[0]
 
 
-def row_key(task: str, camera: str) -> str:
-    """The table's row (and dataset, checkpoint) name of ``task`` seen through ``camera``."""
-    return task if camera == "top" else f"{task}, {camera} camera"
+def row_key(task: str, camera: str, vision_lr: float | None = None) -> str:
+    """The table's row (and checkpoint) name of ``task`` seen through ``camera``, its vision backbones
+    trained at ``vision_lr`` (None: the optimizer's lr); without ``vision_lr`` also the dataset's name."""
+    key = task if camera == "top" else f"{task}, {camera} camera"
+    return key if vision_lr is None else f"{key}{VISION_LR_ROW}{vision_lr:g}"
+
+
+def dataset_key(key: str) -> str:
+    """The dataset (and expert) name of the table's row ``key``: one recording serves every vision lr."""
+    return key.split(VISION_LR_ROW)[0]
 
 
 def chance(task: str) -> float | None:
@@ -93,6 +103,12 @@ def main() -> None:
     parser.add_argument(
         "--camera", default="top", choices=CAMERAS, help="the camera the policy reads (top: the paper's)"
     )
+    parser.add_argument(
+        "--vision-lr",
+        type=float,
+        default=None,
+        help=f"the vision backbones' lr (--policy.vision_lr; default: the lr, {SETTINGS.lr:g})",
+    )
     parser.add_argument("--name", default="memory_vs_none", help="results/<name>.{json,md,png}")
     parser.add_argument(
         "--action-noise", type=float, default=ACTION_NOISE, help="the recorder's DART noise; 0 = none"
@@ -100,15 +116,17 @@ def main() -> None:
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
     wrist = args.camera == "wrist"
-    camera_override = {"image_key": f"{OBS_IMAGES}.{args.camera}"} if wrist else {}
+    row_overrides = {"image_key": f"{OBS_IMAGES}.{args.camera}"} if wrist else {}
+    if args.vision_lr is not None:
+        row_overrides["vision_lr"] = f"{args.vision_lr:g}"
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
-        key = row_key(task, args.camera)
+        key = row_key(task, args.camera, args.vision_lr)
         # whole episodes: the demonstrations hold still at the target after the first success
         dataset = study.dataset(
             MikasaEnv(task=task, end_on_success=False, wrist_camera=wrist),
             args.episodes,
             seed=RECORD_SEED,
-            name=key,
+            name=dataset_key(key),
             action_noise=args.action_noise,
         )
         for name in [v.strip() for v in args.variants.split(",")]:
@@ -117,7 +135,7 @@ def main() -> None:
                 SETTINGS,
                 steps=args.steps,
                 threads=args.threads,
-                policy_overrides={**SETTINGS.policy_overrides, **camera_override, **overrides},
+                policy_overrides={**SETTINGS.policy_overrides, **row_overrides, **overrides},
             ).with_memory_type(memory_type)
 
             def run(task=task, key=key, name=name, settings=settings, dataset=dataset) -> dict:
@@ -227,7 +245,7 @@ def table(results: dict, experts: dict) -> str:
                 if far
                 else "-"
             )
-            expert = experts.get(task)
+            expert = experts.get(dataset_key(task))
             memory_vla, pi0 = PAPER.get(family(task), (None, None))
             # a task without candidates to reach (InterceptMedium) has no breakdown, only success or failure
             keys = ("right target not held", "wrong target", "none reached")

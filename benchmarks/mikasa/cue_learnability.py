@@ -1,0 +1,190 @@
+"""Can the ``cpu`` preset's VLM learn to see ShellGameTouch's cue at all? Supervised, from the cue frame.
+
+The policies of ``memory_vs_none`` choose a mug no better than a random pick, and ``cue_probe`` finds the
+ball's slot only weakly in their tokens on the cue frame. This asks the question without the action loss,
+the memory or the DiT in the way: the policy's own ``VisionLanguageCognition`` (built by the config, random
+init, the processor's instruction prompt) is trained end to end, with a linear head on its perceptual
+tokens and another on its cognitive token, to name the slot (left / middle / right) of the ball on the
+episode's first frame (step 0: the ball alone, no mugs). The slot is a coarse target: the three slots are
+0.2 m apart, the mugs' row is placed within +-0.1 m, so the ball's y alone decides it.
+
+Frames: ``--episodes`` resets from seed 10000 (neither the demonstrations' seeds, nor the evaluation's, nor
+``cue_probe``'s), both cameras; the first 2/3 train, the rest are held out. Each probe trains with the
+optimizer lerobot-train builds for the policy (AdamW, the policy's parameter groups: ``vision_lr`` for the
+vision backbones, the lr for the rest and the heads, gradient clip 1.0), batch 16, and prints the held-out
+accuracy every ``--every`` steps (chance 33%).
+
+    python -m benchmarks.mikasa.cue_learnability [--probes "top p16 lr 0.001,..."] [--steps 800]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from lerobot.utils.constants import OBS_IMAGES, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from torch import Tensor, nn
+
+from benchmarks.harness import results_path, write_results
+from lerobot_policy_memoryvla.configuration_memoryvla import MemoryVLAConfig
+from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
+from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
+from lerobot_policy_memoryvla.modeling_memoryvla import MemoryVLAPolicy
+from lerobot_policy_memoryvla.presets import PRESETS
+from lerobot_policy_memoryvla.processor_memoryvla import make_memoryvla_pre_post_processors
+
+TASK = "ShellGameTouch-VLA-v0"
+FIRST_SEED = 10_000
+BATCH = 16
+
+
+@dataclass(frozen=True)
+class Probe:
+    """One training of the VLM on the cue frames: the camera, the ViTs' patch size, the lr of everything
+    but the vision backbones, and theirs (None: the lr)."""
+
+    camera: str
+    patch: int
+    lr: float
+    vision_lr: float | None = None
+
+    @property
+    def name(self) -> str:
+        vision = "" if self.vision_lr is None else f" vision {self.vision_lr:g}"
+        return f"{self.camera} p{self.patch} lr {self.lr:g}{vision}"
+
+    def config(self) -> MemoryVLAConfig:
+        vit = {**PRESETS["cpu"]["dino_kwargs"], "patch_size": self.patch}
+        return MemoryVLAConfig.for_camera(
+            f"{OBS_IMAGES}.{self.camera}",
+            preset="cpu",
+            device="cpu",
+            dino_kwargs=vit,
+            siglip_kwargs={**PRESETS["cpu"]["siglip_kwargs"], **vit},
+            optimizer_lr=self.lr,
+            vision_lr=self.vision_lr,
+        )
+
+
+# The memory_vs_none rows' setting (lr 1e-3 everywhere), the same with the vision backbones at 1e-4, that
+# at the paper's token count (8 px patches: a 16 x 16 grid), and the hand camera's two settings.
+PROBES = [
+    Probe("top", 16, 1e-3),
+    Probe("top", 16, 1e-3, 1e-4),
+    Probe("top", 8, 1e-3, 1e-4),
+    Probe("wrist", 16, 1e-3),
+    Probe("wrist", 16, 1e-3, 1e-4),
+]
+
+
+def cue_frames(episodes: int) -> tuple[dict[str, torch.Tensor], torch.Tensor, str]:
+    """The first frame of ``episodes`` episodes from ``FIRST_SEED``: camera -> [N, 3, 128, 128] in [0, 1],
+    the ball's slot [N], and the task's instruction."""
+    env = make_mikasa_env(TASK, wrist_camera=True)
+    frames: dict[str, list] = {"top": [], "wrist": []}
+    slots = []
+    for seed in range(FIRST_SEED, FIRST_SEED + episodes):
+        observation, _ = env.reset(seed=seed)
+        for camera, images in frames.items():
+            images.append(torch.from_numpy(observation["pixels"][camera]).permute(2, 0, 1))
+        slots.append(touch_scene(env.env).right)
+    instruction = env.task_description()
+    env.close()
+    images = {camera: torch.stack(x).float() / 255 for camera, x in frames.items()}
+    return images, torch.tensor(slots), instruction
+
+
+def train_probe(probe: Probe, images: Tensor, slots: Tensor, instruction: str, steps: int, every: int):
+    """Held-out accuracy of the perceptual-token and cognitive-token heads every ``every`` steps."""
+    config = probe.config()
+    torch.manual_seed(0)
+    policy = MemoryVLAPolicy(config, load_pretrained_weights=False)
+    cognition = policy.model.cognition
+    pre, _ = make_memoryvla_pre_post_processors(config)
+    prompt = pre({config.camera_key: images[:1], "task": [instruction]})
+    tokens, mask = prompt[OBS_LANGUAGE_TOKENS], prompt[OBS_LANGUAGE_ATTENTION_MASK]  # [1, S] each
+    heads = nn.ModuleDict(
+        {
+            "perceptual tokens": nn.Linear(cognition.num_perceptual_tokens * cognition.perceptual_dim, 3),
+            "cognitive token": nn.Linear(cognition.cognitive_dim, 3),
+        }
+    )
+    groups = policy.get_optim_params() + [{"params": list(heads.parameters())}]
+    optimizer = torch.optim.AdamW(groups, lr=config.optimizer_lr, weight_decay=config.optimizer_weight_decay)
+    n_train = 2 * len(slots) // 3
+
+    def logits(x: Tensor) -> dict[str, Tensor]:
+        p, c = cognition(x, tokens.expand(len(x), -1), mask.expand(len(x), -1))  # [B, N_p, d_p], [B, 1, d_c]
+        return {
+            "perceptual tokens": heads["perceptual tokens"](p.flatten(1)),
+            "cognitive token": heads["cognitive token"](c[:, 0]),
+        }
+
+    def held_out() -> dict[str, float]:
+        policy.eval()
+        with torch.no_grad():
+            out = [logits(images[i : i + 50]) for i in range(n_train, len(slots), 50)]
+        policy.train()
+        return {
+            name: 100 * float((torch.cat([o[name] for o in out]).argmax(1) == slots[n_train:]).float().mean())
+            for name in heads
+        }
+
+    generator = torch.Generator().manual_seed(0)
+    curve, start = [], time.perf_counter()
+    for step in range(1, steps + 1):
+        rows = torch.randint(0, n_train, (BATCH,), generator=generator)
+        loss = sum(F.cross_entropy(out, slots[rows]) for out in logits(images[rows]).values())
+        optimizer.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_([p for g in groups for p in g["params"]], config.optimizer_grad_clip_norm)
+        optimizer.step()
+        if step % every == 0:
+            curve.append({"step": step, **held_out()})
+            print(f"  {probe.name}, step {step}: {curve[-1]}", flush=True)
+    return {"probe": probe.name, "s_per_step": (time.perf_counter() - start) / steps, "curve": curve}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--episodes", type=int, default=600)
+    parser.add_argument("--steps", type=int, default=800)
+    parser.add_argument("--every", type=int, default=200)
+    parser.add_argument(
+        "--probes", default=None, help=f"comma-separated names, of {[p.name for p in PROBES]}; default: all"
+    )
+    parser.add_argument("--json", type=Path, default=results_path(__file__), help="where the curves go")
+    args = parser.parse_args()
+    chosen = PROBES if args.probes is None else [p for p in PROBES if p.name in args.probes.split(",")]
+    if args.probes is not None and len(chosen) != len(args.probes.split(",")):
+        raise ValueError(f"--probes {args.probes!r}: each must be one of {[p.name for p in PROBES]}")
+    images, slots, instruction = cue_frames(args.episodes)
+    print(f"{TASK}: {args.episodes} cue frames from seed {FIRST_SEED}, slots {slots.bincount().tolist()}")
+    rows = [train_probe(p, images[p.camera], slots, instruction, args.steps, args.every) for p in chosen]
+    print("| probe | s per step | " + " | ".join(f"step {c['step']}" for c in rows[0]["curve"]) + " |")
+    print("|---|---|" + "---|" * len(rows[0]["curve"]))
+    for row in rows:
+        cells = " | ".join(
+            f"{c['perceptual tokens']:.0f}% / {c['cognitive token']:.0f}%" for c in row["curve"]
+        )
+        print(f"| {row['probe']} | {row['s_per_step']:.2f} | {cells} |")
+    write_results(
+        args.json,
+        {
+            "task": TASK,
+            "episodes": args.episodes,
+            "first_seed": FIRST_SEED,
+            "held_out": len(slots) - 2 * len(slots) // 3,
+            "rows": rows,
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
