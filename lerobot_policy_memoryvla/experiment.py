@@ -267,7 +267,10 @@ class Study:
         """``episodes`` expert demonstrations in ``env`` from ``seed`` (recorded unless already there, with
         ``record``'s ``action_noise``); the expert's success rate goes to ``results["experts"]``."""
         path = self.output / f"data_{slug(name or env.task)}"
-        if not (path / "meta" / "info.json").exists():
+        # LeRobot writes meta/info.json with the first episode and counts each saved one there: a recording
+        # that stopped part way has the file, with fewer episodes
+        info = path / "meta" / "info.json"
+        if not info.exists() or json.loads(info.read_text())["total_episodes"] < episodes:
             shutil.rmtree(path, ignore_errors=True)  # an interrupted recording
             self.clock.log(f"{env.task}: recording {episodes} expert episodes -> {path}")
             _, tried = record(

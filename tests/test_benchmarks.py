@@ -4,6 +4,7 @@ variant, a published table), run through two benchmarks at smoke size, one per e
 import json
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import pytest
@@ -31,6 +32,30 @@ def test_studies_side_by_side_on_one_output_keep_each_others_results(tmp_path):
         "task": {"memory": {"success": 10.0}, "no memory": {"success": 20.0, "seed": 1}},
         "other task": {"memory": {"success": 30.0}},
     }
+
+
+def test_a_recording_interrupted_part_way_is_recorded_again(tmp_path, monkeypatch):
+    # LeRobot's meta/info.json exists from the first saved episode: its count tells a finished recording
+    import lerobot_policy_memoryvla.experiment as experiment
+
+    calls = []
+
+    def fake_record(env, episodes, path, **kwargs):
+        calls.append(episodes)
+        (path / "meta").mkdir(parents=True)
+        (path / "meta" / "info.json").write_text(json.dumps({"total_episodes": episodes}))
+        return path, episodes
+
+    monkeypatch.setattr(experiment, "record", fake_record)
+    study = Study(tmp_path / "work", tmp_path / "results", "x")
+    partial = tmp_path / "work" / "data_task" / "meta"
+    partial.mkdir(parents=True)
+    (partial / "info.json").write_text(json.dumps({"total_episodes": 1}))  # stopped after one of three
+    env = types.SimpleNamespace(task="task")  # only its name is read: the recorder is faked
+    assert study.dataset(env, 3, name="task") == tmp_path / "work" / "data_task"
+    assert calls == [3]
+    study.dataset(env, 3, name="task")  # now complete: reused
+    assert calls == [3]
 
 
 def test_the_bar_plot_names_a_variant_missing_from_the_first_group(tmp_path, monkeypatch):
