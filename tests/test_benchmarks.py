@@ -7,6 +7,7 @@ import sys
 import types
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from helpers import run
@@ -56,6 +57,22 @@ def test_a_recording_interrupted_part_way_is_recorded_again(tmp_path, monkeypatc
     assert calls == [3]
     study.dataset(env, 3, name="task")  # now complete: reused
     assert calls == [3]
+
+
+def test_the_cue_probe_scores_each_held_out_episode_and_splits_them_by_cue_length():
+    from benchmarks.mikasa.cue_probe import cue_length_groups, ridge_hits
+
+    rng = np.random.default_rng(0)
+    y = np.arange(60) % 3
+    x = np.eye(3)[y] * 5 + rng.normal(size=(60, 3))  # the class is in the features
+    hits = ridge_hits(x, y, n_train=40)
+    assert hits.shape == (20,) and hits.dtype == bool and hits.mean() > 0.9
+    assert ridge_hits(rng.normal(size=(60, 3)), y, n_train=40).mean() < 0.7  # noise: near chance
+    # acts_from 4 and 7 with calls of 4 actions: the first call's actions are all no-ops
+    groups = cue_length_groups([0, 3, 4, 7], n_action_steps=4)
+    assert groups["first call acts"].tolist() == [True, True, False, False]
+    assert groups["first call all no-op"].tolist() == [False, False, True, True]
+    assert list(cue_length_groups([1, 2], n_action_steps=4)) == ["first call acts"]  # empty groups left out
 
 
 def test_the_bar_plot_names_a_variant_missing_from_the_first_group(tmp_path, monkeypatch):

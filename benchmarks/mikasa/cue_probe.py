@@ -11,6 +11,8 @@ cue's colour):
   *fused* tokens hold beyond the current ones comes from what retrieval read from the bank. One caveat: when
   the cue ends inside an earlier call's action chunk, that call (which saw the cue) has already moved the
   arm, and the current frame shows where it went; compare fused with current, not with chance.
+  So each score is also given over the held-out episodes split by this (``by cue length``): where the first
+  call's actions are all no-ops, the arm has not moved at the choice, and only the bank can hold the answer.
 
 High on the cue frame and no higher after fusion than before it means the cue is stored but not retrieved.
 
@@ -21,6 +23,7 @@ High on the cue frame and no higher after fusion than before it means the cue is
 from __future__ import annotations
 
 import argparse
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -30,17 +33,28 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from benchmarks.harness import load_checkpoint, policy_batch, results_path, write_results
 from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
 from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
+from lerobot_policy_memoryvla.probe import STREAM_MODULES, STREAMS, MemoryProbe
 
 
-def ridge_accuracy(x: np.ndarray, y: np.ndarray, n_train: int, penalty: float = 10.0) -> float:
-    """Test accuracy of a one-vs-rest ridge classifier on standardised features."""
+def ridge_hits(x: np.ndarray, y: np.ndarray, n_train: int, penalty: float = 10.0) -> np.ndarray:
+    """Whether a one-vs-rest ridge classifier on standardised features, fitted on the first ``n_train``
+    rows, names each later row's class: [len(y) - n_train] bool."""
     mean, std = x[:n_train].mean(0), x[:n_train].std(0) + 1e-6
     x = (x - mean) / std
     targets = np.eye(y.max() + 1)[y[:n_train]]
     weights = np.linalg.solve(
         x[:n_train].T @ x[:n_train] + penalty * np.eye(x.shape[1]), x[:n_train].T @ targets
     )
-    return float(((x[n_train:] @ weights).argmax(1) == y[n_train:]).mean())
+    return (x[n_train:] @ weights).argmax(1) == y[n_train:]
+
+
+def cue_length_groups(acts_from: list[int], n_action_steps: int) -> dict[str, np.ndarray]:
+    """The episodes whose first call (at step 0, the cue in view) already acts, and so moves the arm before
+    the choice, and those whose first call's actions are all no-ops: name -> [len(acts_from)] bool, the
+    empty groups left out."""
+    acts = np.array(acts_from) < n_action_steps
+    groups = {"first call acts": acts, "first call all no-op": ~acts}
+    return {name: group for name, group in groups.items() if group.any()}
 
 
 def cue_tokens(policy, batch) -> dict[str, np.ndarray]:
@@ -52,9 +66,11 @@ def cue_tokens(policy, batch) -> dict[str, np.ndarray]:
     return {"cognitive token": c[0, 0].numpy(), "perceptual tokens": p[0].flatten().numpy()}
 
 
-def choice_tokens(policy, pre, post, env, observation, instruction: str) -> dict[str, np.ndarray]:
-    """Roll the policy out up to its first model call once actions act; that call's tokens before and
-    after the memory step."""
+def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tuple[dict, dict]:
+    """Roll the policy out up to its first model call once actions act: that call's tokens before and
+    after the memory step, and per stream with a bank its retrieval's weight on the first frame's entry
+    (t=0, where the cue is in view), the number of entries it read and its gate's mean weight on what it
+    retrieved (NaN without a gate)."""
     calls = []
 
     def record(module, args, output):  # the memory's forward over one inference call (one frame)
@@ -62,27 +78,49 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> dict
         fused_p, fused_c, _ = output
         calls.append({"p": p[:, 0], "c": c[:, 0], "fused p": fused_p[:, 0], "fused c": fused_c[:, 0]})
 
-    hook = policy.model.memory.register_forward_hook(record)
+    gates = {}  # stream -> the gate's mean weight on the retrieved tokens at the latest call
+
+    def record_gate(stream, module, args, output):
+        gates[stream] = float(torch.sigmoid(module.proj(torch.cat(args, dim=-1))).mean())
+
+    memory = policy.model.memory
+    hooks = [memory.register_forward_hook(record)]
+    for stream, attribute in STREAM_MODULES.items():
+        module = getattr(memory, attribute)
+        if module is not None and module.gate is not None:
+            hooks.append(module.gate.register_forward_hook(partial(record_gate, stream)))
     try:
-        acts_from = touch_scene(env.env).acts_from
-        while True:
-            revealed = int(env.unwrapped.elapsed_steps[0]) >= acts_from
-            n_calls = len(calls)
-            batch = policy_batch([observation], [instruction], pre)
-            with torch.inference_mode():
-                action = post(policy.select_action(batch)).numpy()[0]
-            if revealed and len(calls) > n_calls:
-                call = calls[-1]
-                break
-            observation, *_ = env.step(action)
+        with MemoryProbe(policy) as probe:
+            acts_from = touch_scene(env.env).acts_from
+            while True:
+                revealed = int(env.unwrapped.elapsed_steps[0]) >= acts_from
+                n_calls = len(calls)
+                batch = policy_batch([observation], [instruction], pre)
+                with torch.inference_mode():
+                    action = post(policy.select_action(batch)).numpy()[0]
+                if revealed and len(calls) > n_calls:
+                    call = calls[-1]
+                    break
+                observation, *_ = env.step(action)
     finally:
-        hook.remove()
-    return {
+        for hook in hooks:
+            hook.remove()
+    tokens = {
         "current cognitive token": call["c"][0, 0].numpy(),
         "current perceptual tokens": call["p"][0].flatten().numpy(),
         "fused cognitive token": call["fused c"][0, 0].numpy(),
         "fused perceptual tokens": call["fused p"][0].flatten().numpy(),
     }
+    reads = {}
+    for stream in STREAMS:
+        read = getattr(probe.calls[-1], stream) if probe.calls else None
+        if read is not None:
+            reads[stream] = (
+                float(read.entry_weights()[0, 0]),
+                int(read.lengths[0]),
+                gates.get(stream, np.nan),
+            )
+    return tokens, reads
 
 
 def main() -> None:
@@ -98,17 +136,19 @@ def main() -> None:
     policy, pre, post = load_checkpoint(args.checkpoint)
     env = make_mikasa_env(args.task, wrist_camera=True)  # both cameras: the policy reads its image_key
     features: dict[str, dict[str, list]] = {"cue frame": {}, "first call once actions act": {}}
-    target = []
+    target, acts_from, reads = [], [], {}
     for seed in range(args.first_seed, args.first_seed + args.episodes):
         torch.manual_seed(0)
         observation, _ = env.reset(seed=seed)
         policy.reset()
         target.append(touch_scene(env.env).right)
+        acts_from.append(touch_scene(env.env).acts_from)
         instruction = env.task_description()
-        frames = {
-            "cue frame": cue_tokens(policy, policy_batch([observation], [instruction], pre)),
-            "first call once actions act": choice_tokens(policy, pre, post, env, observation, instruction),
-        }
+        cue = cue_tokens(policy, policy_batch([observation], [instruction], pre))
+        choice, read = choice_tokens(policy, pre, post, env, observation, instruction)
+        frames = {"cue frame": cue, "first call once actions act": choice}
+        for stream, weight_and_entries in read.items():
+            reads.setdefault(stream, []).append(weight_and_entries)
         for frame, tokens in frames.items():
             for name, x in tokens.items():
                 features[frame].setdefault(name, []).append(x)
@@ -120,13 +160,48 @@ def main() -> None:
         f"from seed {args.first_seed}, probes fitted on {n_train}, scored on {args.episodes - n_train} "
         f"(chance {chance:.0f}%)"
     )
-    results = {}
+    groups = cue_length_groups(acts_from[n_train:], policy.config.n_action_steps)  # of the held-out episodes
+    results, by_cue_length = {}, {name: {"episodes": int(group.sum())} for name, group in groups.items()}
     for frame, tokens in features.items():
         print(f"  {frame}:")
         for name, x in tokens.items():
-            x = np.stack(x).astype(np.float64)
-            results[f"{frame}: {name}"] = score = 100 * ridge_accuracy(x, np.array(target), n_train)
-            print(f"    {name} ({x.shape[1]} features): right target {score:.0f}%")
+            hits = ridge_hits(np.stack(x).astype(np.float64), np.array(target), n_train)
+            results[f"{frame}: {name}"] = score = 100 * float(hits.mean())
+            split = {group_name: 100 * float(hits[group].mean()) for group_name, group in groups.items()}
+            for group_name, group_score in split.items():
+                by_cue_length[group_name][f"{frame}: {name}"] = group_score
+            print(
+                f"    {name} ({len(x[0])} features): right target {score:.0f}% ("
+                + ", ".join(f"{group_name}: {group_score:.0f}%" for group_name, group_score in split.items())
+                + ")"
+            )
+    # the retrieval at the choice, over every episode (nothing is fitted): the first frame's entry's weight
+    # against a uniform read's, 1 / the entries read
+    cue_entry = {}
+    for stream, rows in reads.items():
+        weight, entries, gate = np.array(rows).T
+        all_groups = {
+            "all": np.ones(len(rows), bool),
+            **cue_length_groups(acts_from, policy.config.n_action_steps),
+        }
+        cue_entry[stream] = {
+            name: {
+                "episodes": int(group.sum()),
+                "weight": float(weight[group].mean()),
+                "uniform": float((1 / entries[group]).mean()),
+                "entries read": float(entries[group].mean()),
+                "gate on the retrieved": float(gate[group].mean()),
+            }
+            for name, group in all_groups.items()
+        }
+        print(
+            f"  {stream} retrieval at the choice, weight on the first frame's entry: "
+            + ", ".join(
+                f"{name} {v['weight']:.2f} (uniform {v['uniform']:.2f}, gate {v['gate on the retrieved']:.2f}, "
+                f"n={v['episodes']})"
+                for name, v in cue_entry[stream].items()
+            )
+        )
     write_results(
         args.json,
         {
@@ -134,6 +209,8 @@ def main() -> None:
             "task": args.task,
             "episodes": args.episodes,
             "accuracy": results,
+            "by cue length": by_cue_length,
+            "retrieval at the choice, first frame's entry": cue_entry,
         },
     )
 
