@@ -13,6 +13,7 @@ training forwards over history windows pass unrecorded.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import partial
 
@@ -53,6 +54,19 @@ class StreamRead:
     def entry_weights(self) -> Tensor:
         """[B, L] attention on each entry (its tokens summed); rows with entries sum to 1."""
         return self.token_weights().sum(-1)
+
+    def token_spread(self) -> Tensor:
+        """[B, L] how evenly each query spreads its weight on an entry over the entry's n tokens: the entropy
+        of that weight renormalised within the entry, over log n, averaged over layers, heads and queries.
+        1: evenly, so every query reads the entry's mean and a token's place (where in the image) is lost;
+        0: each query reads one token. NaN for empty slots and single-token entries (the cognitive stream)."""
+        n = self.attention.shape[-1]
+        if n == 1:
+            return torch.full(self.valid.shape, float("nan"))
+        p = self.attention / self.attention.sum(-1, keepdim=True).clamp_min(1e-12)  # [R, B, H, N, L, n]
+        entropy = -(p * p.clamp_min(1e-12).log()).sum(-1)  # [R, B, H, N, L]
+        spread = entropy.mean(dim=(0, 2, 3)) / math.log(n)  # [B, L]
+        return spread.masked_fill(~self.valid, float("nan"))
 
 
 @dataclass(frozen=True)

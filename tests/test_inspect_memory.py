@@ -14,7 +14,7 @@ from helpers import episode, make_policy, noise_for, rollout
 from lerobot_policy_memoryvla.envs import MemorySuiteEnv, record
 from lerobot_policy_memoryvla.experiment import Clock, TrainSettings, train
 from lerobot_policy_memoryvla.memory import RetrievalBlock
-from lerobot_policy_memoryvla.probe import MemoryProbe, entry_spans
+from lerobot_policy_memoryvla.probe import MemoryProbe, StreamRead, entry_spans
 
 INSPECT = [sys.executable, "-m", "lerobot_policy_memoryvla.inspect_memory"]
 
@@ -73,6 +73,20 @@ def test_each_call_reads_a_distribution_over_the_banks_entries(consolidation):
             assert covered == list(range(7)) and any(last > first for first, last in spans[-1])
         else:  # FIFO keeps the last L calls, each alone
             assert covered == [4, 5, 6] and all(first == last for first, last in spans[-1])
+
+
+def test_token_spread_is_one_for_an_even_read_and_zero_for_a_single_token():
+    # one layer, row, head; two queries over L=2 slots of n=4 tokens, the second slot empty
+    attention = torch.zeros(1, 1, 1, 2, 2, 4)
+    attention[..., 0, 0, :] = 0.25  # the first query spreads its weight evenly over the entry's tokens
+    attention[..., 1, 0, 2] = 1.0  # the second reads one token
+    timesteps = torch.tensor([[0, 0]])
+    read = StreamRead(timesteps, torch.tensor([1]), attention, timesteps, torch.tensor([2]))
+    spread = read.token_spread()  # [B, L]
+    torch.testing.assert_close(spread[0, 0], torch.tensor(0.5))  # the mean of 1 and 0 over the queries
+    assert torch.isnan(spread[0, 1])  # an empty slot
+    single = StreamRead(timesteps, torch.tensor([1]), attention[..., :1], timesteps, torch.tensor([2]))
+    assert torch.isnan(single.token_spread()).all()  # one token per entry: nothing to spread over
 
 
 @pytest.fixture(scope="module")

@@ -69,8 +69,9 @@ def cue_tokens(policy, batch) -> dict[str, np.ndarray]:
 def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tuple[dict, dict]:
     """Roll the policy out up to its first model call once actions act: that call's tokens before and
     after the memory step, and per stream with a bank its retrieval's weight on the first frame's entry
-    (t=0, where the cue is in view), the number of entries it read and its gate's mean weight on what it
-    retrieved (NaN without a gate)."""
+    (t=0, where the cue is in view), the number of entries it read, its gate's mean weight on what it
+    retrieved (NaN without a gate) and how evenly its queries spread over that entry's tokens
+    (``StreamRead.token_spread``)."""
     calls = []
 
     def record(module, args, output):  # the memory's forward over one inference call (one frame)
@@ -119,6 +120,7 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tupl
                 float(read.entry_weights()[0, 0]),
                 int(read.lengths[0]),
                 gates.get(stream, np.nan),
+                float(read.token_spread()[0, 0]),
             )
     return tokens, reads
 
@@ -179,7 +181,7 @@ def main() -> None:
     # against a uniform read's, 1 / the entries read
     cue_entry = {}
     for stream, rows in reads.items():
-        weight, entries, gate = np.array(rows).T
+        weight, entries, gate, spread = np.array(rows).T
         all_groups = {
             "all": np.ones(len(rows), bool),
             **cue_length_groups(acts_from, policy.config.n_action_steps),
@@ -191,6 +193,7 @@ def main() -> None:
                 "uniform": float((1 / entries[group]).mean()),
                 "entries read": float(entries[group].mean()),
                 "gate on the retrieved": float(gate[group].mean()),
+                "spread over its tokens": float(spread[group].mean()),
             }
             for name, group in all_groups.items()
         }
@@ -198,7 +201,7 @@ def main() -> None:
             f"  {stream} retrieval at the choice, weight on the first frame's entry: "
             + ", ".join(
                 f"{name} {v['weight']:.2f} (uniform {v['uniform']:.2f}, gate {v['gate on the retrieved']:.2f}, "
-                f"n={v['episodes']})"
+                f"spread over its tokens {v['spread over its tokens']:.2f}, n={v['episodes']})"
                 for name, v in cue_entry[stream].items()
             )
         )
