@@ -203,8 +203,12 @@ class GateFusion(nn.Module):
         nn.init.normal_(self.proj.weight, std=1e-3)
         nn.init.zeros_(self.proj.bias)
 
+    def weight(self, x: Tensor, retrieved: Tensor) -> Tensor:
+        """g [B, N, D], the share of the retrieved tokens in the fused ones."""
+        return torch.sigmoid(self.proj(torch.cat([x, retrieved], dim=-1)))
+
     def forward(self, x: Tensor, retrieved: Tensor) -> Tensor:
-        g = torch.sigmoid(self.proj(torch.cat([x, retrieved], dim=-1)))  # [B, N, D]
+        g = self.weight(x, retrieved)  # [B, N, D]
         return g * retrieved + (1 - g) * x
 
 

@@ -62,7 +62,7 @@ class StreamRead:
         0: each query reads one token. NaN for empty slots and single-token entries (the cognitive stream)."""
         n = self.attention.shape[-1]
         if n == 1:
-            return torch.full(self.valid.shape, float("nan"))
+            return torch.full(self.valid.shape, float("nan"), device=self.attention.device)
         p = self.attention / self.attention.sum(-1, keepdim=True).clamp_min(1e-12)  # [R, B, H, N, L, n]
         entropy = -(p * p.clamp_min(1e-12).log()).sum(-1)  # [R, B, H, N, L]
         spread = entropy.mean(dim=(0, 2, 3)) / math.log(n)  # [B, L]

@@ -82,7 +82,7 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tupl
     gates = {}  # stream -> the gate's mean weight on the retrieved tokens at the latest call
 
     def record_gate(stream, module, args, output):
-        gates[stream] = float(torch.sigmoid(module.proj(torch.cat(args, dim=-1))).mean())
+        gates[stream] = float(module.weight(*args).mean())
 
     memory = policy.model.memory
     hooks = [memory.register_forward_hook(record)]
@@ -149,8 +149,8 @@ def main() -> None:
         cue = cue_tokens(policy, policy_batch([observation], [instruction], pre))
         choice, read = choice_tokens(policy, pre, post, env, observation, instruction)
         frames = {"cue frame": cue, "first call once actions act": choice}
-        for stream, weight_and_entries in read.items():
-            reads.setdefault(stream, []).append(weight_and_entries)
+        for stream, read_stats in read.items():
+            reads.setdefault(stream, []).append(read_stats)
         for frame, tokens in frames.items():
             for name, x in tokens.items():
                 features[frame].setdefault(name, []).append(x)
