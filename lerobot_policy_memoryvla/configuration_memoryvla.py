@@ -96,6 +96,10 @@ class MemoryVLAConfig(PreTrainedConfig):
         n_retrieval_layers: transformer layers of cross-attention from the current tokens to the bank.
         memory_num_heads: attention heads of those layers; 1 is the authors' single-head block.
         memory_timestep_encoding: add the sinusoidal+MLP encoding of each entry's timestep to its keys.
+        memory_token_positions: add a learned embedding of each token's place among its frame's tokens
+            (which image patch) to the retrieval's queries and keys, so that a query can also read an
+            entry by place, not only by content and timestep. Zero at init, i.e. the authors' block.
+            Not in the paper.
         memory_fusion: "gate" (x~ = g*H + (1-g)*x, g = sigmoid(W[x;H])) or "add" ((x + H) / 2).
         memory_consolidation: "merge" (average the most cosine-similar adjacent pair when the bank
             overflows; the merged entry keeps the earlier timestep) or "fifo" (drop the oldest).
@@ -222,6 +226,7 @@ class MemoryVLAConfig(PreTrainedConfig):
     n_retrieval_layers: int = 2
     memory_num_heads: int = 1
     memory_timestep_encoding: bool = True
+    memory_token_positions: bool = False
     memory_fusion: str = "gate"
     memory_consolidation: str = "merge"
     memory_write: str = "raw"
@@ -346,6 +351,11 @@ class MemoryVLAConfig(PreTrainedConfig):
             raise ValueError(
                 "`memory_entry_gradient` trains through memory entries, and memory_type='none' has none: "
                 "set --policy.memory_entry_gradient=false."
+            )
+        if self.memory_token_positions and self.memory_type == "none":
+            raise ValueError(
+                "`memory_token_positions` acts in the memory's retrieval, and memory_type='none' has none: "
+                "set --policy.memory_token_positions=false."
             )
         if self.n_action_steps > self.chunk_size:
             raise ValueError(

@@ -68,6 +68,7 @@ def model_card(
         "stride (dataset frames per entry)": config.memory_stride,
         "retrieval layers / heads": f"{config.n_retrieval_layers} / {config.memory_num_heads}",
         "timestep encoding": config.memory_timestep_encoding,
+        "token positions in retrieval": config.memory_token_positions,
         "fusion": config.memory_fusion,
         "consolidation": config.memory_consolidation,
         "written to the bank": config.memory_write,

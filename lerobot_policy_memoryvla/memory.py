@@ -171,21 +171,35 @@ class RetrievalBlock(nn.Module):
     def _heads(self, projection: nn.Linear, x: Tensor) -> Tensor:
         return rearrange(projection(x), "b n (h d) -> b h n d", h=self.num_heads)  # [B, H, N, D/H]
 
-    def forward(self, x: Tensor, keys: Tensor, values: Tensor, mask: Tensor) -> Tensor:
-        # x: [B, N, D] queries; keys/values: [B, M, D] flattened bank; mask: [B, M] bool (True = attend)
+    def _queries(self, x: Tensor, positions: Tensor | None) -> Tensor:
+        """[B, H, N, D/H]; positions [N, D] (``memory_token_positions``) place the queries, not the residual."""
+        return self._heads(self.q_proj, x if positions is None else x + positions)
+
+    def attend(
+        self, x: Tensor, keys: Tensor, values: Tensor, mask: Tensor, positions: Tensor | None = None
+    ) -> Tensor:
+        """[B, N, D] what the queries x read from the bank: the cross-attention's output, before the
+        residual. keys/values: [B, M, D] the flattened bank; mask: [B, M] bool (True = attend)."""
         q, k, v = (
-            self._heads(self.q_proj, x),
+            self._queries(x, positions),
             self._heads(self.k_proj, keys),
             self._heads(self.v_proj, values),
         )
         attn = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # [B, H, N, D/H]
-        x = self.attn_norm(x + rearrange(attn, "b h n d -> b n (h d)"))  # [B, N, D]
+        return rearrange(attn, "b h n d -> b n (h d)")  # [B, N, D]
+
+    def forward(
+        self, x: Tensor, keys: Tensor, values: Tensor, mask: Tensor, positions: Tensor | None = None
+    ) -> Tensor:
+        x = self.attn_norm(x + self.attend(x, keys, values, mask, positions))  # [B, N, D]
         return self.ffn_norm(x + self.ffn(x))  # [B, N, D]
 
-    def attention_weights(self, x: Tensor, keys: Tensor, mask: Tensor) -> Tensor:
+    def attention_weights(
+        self, x: Tensor, keys: Tensor, mask: Tensor, positions: Tensor | None = None
+    ) -> Tensor:
         """[B, H, N, M] the attention of the queries x over the bank's M tokens that ``forward`` applies
         inside its fused kernel, computed again for inspection (``probe.MemoryProbe``); rows sum to 1."""
-        q, k = self._heads(self.q_proj, x), self._heads(self.k_proj, keys)  # [B, H, N, d], [B, H, M, d]
+        q, k = self._queries(x, positions), self._heads(self.k_proj, keys)  # [B, H, N, d], [B, H, M, d]
         scores = q @ k.transpose(-1, -2) / q.shape[-1] ** 0.5  # [B, H, N, M]
         return scores.masked_fill(~mask[:, None, None, :], float("-inf")).softmax(dim=-1)
 
@@ -221,6 +235,7 @@ class MemorySpec(ConfigSpec):
     n_retrieval_layers: int
     memory_num_heads: int
     memory_timestep_encoding: bool
+    memory_token_positions: bool
     memory_fusion: str
     memory_consolidation: str
     memory_write: str
@@ -238,6 +253,10 @@ class MemoryStream(nn.Module):
         )
         self.gate = GateFusion(dim) if spec.memory_fusion == "gate" else None
         self.timestep_encoder = TimestepEncoder(dim) if spec.memory_timestep_encoding else None
+        # [N, D] each token's place among a frame's N tokens, for queries and keys; zero: the authors' block
+        self.token_positions = (
+            nn.Parameter(torch.zeros(num_tokens, dim)) if spec.memory_token_positions else None
+        )
 
     @property
     def memory_length(self) -> int:
@@ -258,6 +277,10 @@ class MemoryStream(nn.Module):
         keys = entries
         if self.timestep_encoder is not None:
             keys = entries + self.timestep_encoder(bank.timesteps)[:, :, None, :].to(x.dtype)  # [B, L, N, D]
+        positions = None
+        if self.token_positions is not None:
+            positions = self.token_positions.to(x.dtype)  # [N, D]
+            keys = keys + positions  # [B, L, N, D]
         keys = rearrange(keys, "b l n d -> b (l n) d")  # [B, L*N, D]
         values = rearrange(entries, "b l n d -> b (l n) d")  # [B, L*N, D]
         valid = bank.valid
@@ -267,7 +290,7 @@ class MemoryStream(nn.Module):
         mask = repeat(valid, "b l -> b (l n)", n=entries.shape[2])  # [B, L*N]
         h = x
         for block in self.retrieval_blocks:
-            h = block(h, keys, values, mask)  # [B, N, D]
+            h = block(h, keys, values, mask, positions)  # [B, N, D]
         return h
 
     def fuse(self, x: Tensor, retrieved: Tensor, has_history: Tensor) -> Tensor:

@@ -60,13 +60,29 @@ class StreamRead:
         of that weight renormalised within the entry, over log n, averaged over layers, heads and queries.
         1: evenly, so every query reads the entry's mean and a token's place (where in the image) is lost;
         0: each query reads one token. NaN for empty slots and single-token entries (the cognitive stream)."""
-        n = self.attention.shape[-1]
-        if n == 1:
+        p = self._within_entry()  # [R, B, H, N, L, n]
+        if p is None:
             return torch.full(self.valid.shape, float("nan"), device=self.attention.device)
-        p = self.attention / self.attention.sum(-1, keepdim=True).clamp_min(1e-12)  # [R, B, H, N, L, n]
         entropy = -(p * p.clamp_min(1e-12).log()).sum(-1)  # [R, B, H, N, L]
-        spread = entropy.mean(dim=(0, 2, 3)) / math.log(n)  # [B, L]
+        spread = entropy.mean(dim=(0, 2, 3)) / math.log(p.shape[-1])  # [B, L]
         return spread.masked_fill(~self.valid, float("nan"))
+
+    def own_place_weight(self) -> Tensor:
+        """[B, L] the share of each query's weight on an entry that goes to the entry's token at the query's
+        own place (the same image patch), renormalised within the entry and averaged over layers, heads and
+        queries. 1 / n for a read that ignores place, 1 for one that reads each patch's past. NaN for empty
+        slots and single-token entries."""
+        p = self._within_entry()  # [R, B, H, N, L, n]
+        if p is None:
+            return torch.full(self.valid.shape, float("nan"), device=self.attention.device)
+        own = torch.diagonal(p, dim1=3, dim2=5)  # [R, B, H, L, N]: query i on token i
+        return own.mean(dim=(0, 2, 4)).masked_fill(~self.valid, float("nan"))  # [B, L]
+
+    def _within_entry(self) -> Tensor | None:
+        """[R, B, H, N, L, n] the attention renormalised within each entry; None for single-token entries."""
+        if self.attention.shape[-1] == 1:
+            return None
+        return self.attention / self.attention.sum(-1, keepdim=True).clamp_min(1e-12)
 
 
 @dataclass(frozen=True)
@@ -128,8 +144,8 @@ class MemoryProbe:
     def _on_read(self, name: str, module, args, output) -> None:
         if self._pending is None:
             return
-        x, keys, _, mask = args
-        weights = module.attention_weights(x, keys, mask)  # [B, H, N, L*n]
+        x, keys, _, mask, positions = args
+        weights = module.attention_weights(x, keys, mask, positions)  # [B, H, N, L*n]
         length = self._pending["before"][name].memory_length
         self._pending["attention"][name].append(rearrange(weights, "b h q (l n) -> b h q l n", l=length))
 

@@ -64,6 +64,8 @@ def test_saved_config_round_trips(tmp_path):
         ({"dit_num_heads": 3}, "dit_hidden_size"),
         ({"memory_num_heads": 3}, "memory_num_heads"),
         ({"memory_stride": 0}, "memory_stride"),
+        ({"memory_type": "none", "memory_entry_gradient": True}, "memory_entry_gradient"),
+        ({"memory_type": "none", "memory_token_positions": True}, "memory_token_positions"),
         ({"llm_config": {"hidden_size": 8}}, "model_type"),
     ],
 )

@@ -8,6 +8,7 @@ from pathlib import Path
 import av
 import pytest
 import torch
+from einops import rearrange
 from PIL import Image
 
 from helpers import episode, make_policy, noise_for, rollout
@@ -27,11 +28,9 @@ def test_attention_weights_are_what_the_fused_kernel_applies():
     weights = block.attention_weights(x, keys, mask)  # [B, H, N, M]
     torch.testing.assert_close(weights.sum(-1), torch.ones(2, 2, 3))
     assert torch.all(weights[1, :, :, 2:] == 0)  # masked slots get nothing
-    v = block._heads(block.v_proj, values)
-    read = torch.nn.functional.scaled_dot_product_attention(
-        block._heads(block.q_proj, x), block._heads(block.k_proj, keys), v, attn_mask=mask[:, None, None]
-    )
-    torch.testing.assert_close(weights @ v, read, atol=1e-6, rtol=1e-5)
+    v = block._heads(block.v_proj, values)  # [B, H, M, D/H]
+    read = block.attend(x, keys, values, mask)  # [B, N, D]
+    torch.testing.assert_close(rearrange(weights @ v, "b h n d -> b n (h d)"), read, atol=1e-6, rtol=1e-5)
 
 
 def test_the_probe_changes_no_action():
@@ -87,6 +86,18 @@ def test_token_spread_is_one_for_an_even_read_and_zero_for_a_single_token():
     assert torch.isnan(spread[0, 1])  # an empty slot
     single = StreamRead(timesteps, torch.tensor([1]), attention[..., :1], timesteps, torch.tensor([2]))
     assert torch.isnan(single.token_spread()).all()  # one token per entry: nothing to spread over
+
+
+def test_own_place_weight_is_one_for_a_read_by_place_and_one_over_n_for_an_even_read():
+    # one layer, row, head; n=3 queries over L=2 slots of n=3 tokens (as the perceptual stream's)
+    attention = torch.zeros(1, 1, 1, 3, 2, 3)
+    attention[0, 0, 0, :, 0, :] = torch.eye(3) / 2  # each query reads its own place in the first entry
+    attention[0, 0, 0, :, 1, :] = 1 / 6  # and the second entry evenly
+    timesteps = torch.tensor([[0, 1]])
+    read = StreamRead(timesteps, torch.tensor([2]), attention, timesteps, torch.tensor([2]))
+    torch.testing.assert_close(read.own_place_weight(), torch.tensor([[1.0, 1 / 3]]))
+    one_entry = StreamRead(timesteps, torch.tensor([1]), attention, timesteps, torch.tensor([2]))
+    assert torch.isnan(one_entry.own_place_weight()[0, 1])  # an empty slot
 
 
 @pytest.fixture(scope="module")

@@ -170,6 +170,27 @@ def test_timestep_encoding_changes_retrieval_only_when_enabled():
     assert make_stream(memory_timestep_encoding=False).timestep_encoder is None
 
 
+def test_token_positions_start_as_the_authors_block_and_let_a_query_read_by_place():
+    entries = torch.randn(1, N, D)
+    same = torch.randn(1, 1, D).expand(1, N, D)  # N queries alike in content, at N places
+    plain, placed = make_stream(), make_stream(memory_token_positions=True)
+    assert plain.token_positions is None and placed.token_positions.shape == (N, D)
+    placed.load_state_dict({**plain.state_dict(), "token_positions": placed.token_positions})
+    bank = filled_bank(plain, entries, [0])
+    # zero at init: exactly the block without positions
+    torch.testing.assert_close(placed.retrieve(bank, same), plain.retrieve(bank, same))
+    # without places, queries alike in content read alike; with them, each place reads its own
+    assert torch.allclose(plain.retrieve(bank, same), plain.retrieve(bank, same)[:, :1].expand(1, N, D))
+    with torch.no_grad():
+        placed.token_positions.normal_()
+    read = placed.retrieve(bank, same)  # [1, N, D]
+    assert not torch.allclose(read, read[:, :1].expand(1, N, D))
+    # and the embedding trains from zero
+    placed.token_positions.data.zero_()
+    placed.read(bank, torch.randn(1, N, D)).square().sum().backward()
+    assert placed.token_positions.grad.abs().sum() > 0
+
+
 def test_gate_starts_near_half_and_add_fusion_averages():
     stream = make_stream(memory_fusion="gate")
     x, h = torch.randn(2, N, D), torch.randn(2, N, D)

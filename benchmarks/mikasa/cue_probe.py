@@ -13,6 +13,10 @@ cue's colour):
   arm, and the current frame shows where it went; compare fused with current, not with chance.
   So each score is also given over the held-out episodes split by this (``by cue length``): where the first
   call's actions are all no-ops, the arm has not moved at the choice, and only the bank can hold the answer.
+  Between the bank and the fused tokens the same call's retrieval is probed step by step: each layer's
+  values of the first frame's entry (the cue's, projected: what a read can carry), its cross-attention
+  output (what the queries read, before the residual adds the current tokens) and the last layer's output
+  (what the gate mixes in), which says at which step a stored cue is lost.
 
 High on the cue frame and no higher after fusion than before it means the cue is stored but not retrieved.
 
@@ -68,10 +72,14 @@ def cue_tokens(policy, batch) -> dict[str, np.ndarray]:
 
 def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tuple[dict, dict]:
     """Roll the policy out up to its first model call once actions act: that call's tokens before and
-    after the memory step, and per stream with a bank its retrieval's weight on the first frame's entry
+    after the memory step and, per stream with a bank, what its retrieval wrote on the way (each layer's
+    value projection of the first frame's entry, i.e. what a read could carry at most, and its
+    cross-attention output before its residual; the last layer's output, which the gate mixes in);
+    and per stream its retrieval's weight on the first frame's entry
     (t=0, where the cue is in view), the number of entries it read, its gate's mean weight on what it
-    retrieved (NaN without a gate) and how evenly its queries spread over that entry's tokens
-    (``StreamRead.token_spread``)."""
+    retrieved (NaN without a gate), how evenly its queries spread over that entry's tokens
+    (``StreamRead.token_spread``) and how much of it each query puts on its own place
+    (``StreamRead.own_place_weight``)."""
     calls = []
 
     def record(module, args, output):  # the memory's forward over one inference call (one frame)
@@ -80,15 +88,31 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tupl
         calls.append({"p": p[:, 0], "c": c[:, 0], "fused p": fused_p[:, 0], "fused c": fused_c[:, 0]})
 
     gates = {}  # stream -> the gate's mean weight on the retrieved tokens at the latest call
+    read_out = {}  # feature name -> what the latest call's retrieval wrote, before the gate
 
     def record_gate(stream, module, args, output):
         gates[stream] = float(module.weight(*args).mean())
+
+    def record_attention(stream, layer, module, args, output):
+        x, _, values, *_ = args  # an entry has as many tokens as the queries x
+        read_out[f"{stream} values of the first frame's entry, layer {layer}"] = module.v_proj(
+            values[:, : x.shape[1]]
+        )
+        read_out[f"{stream} attention output, layer {layer}"] = module.attend(*args)
+
+    def record_retrieved(stream, module, args, output):
+        read_out[f"{stream} retrieved, before the gate"] = output
 
     memory = policy.model.memory
     hooks = [memory.register_forward_hook(record)]
     for stream, attribute in STREAM_MODULES.items():
         module = getattr(memory, attribute)
-        if module is not None and module.gate is not None:
+        if module is None:
+            continue
+        for layer, block in enumerate(module.retrieval_blocks, 1):
+            hooks.append(block.register_forward_hook(partial(record_attention, stream, layer)))
+        hooks.append(module.retrieval_blocks[-1].register_forward_hook(partial(record_retrieved, stream)))
+        if module.gate is not None:
             hooks.append(module.gate.register_forward_hook(partial(record_gate, stream)))
     try:
         with MemoryProbe(policy) as probe:
@@ -111,6 +135,7 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tupl
         "current perceptual tokens": call["p"][0].flatten().numpy(),
         "fused cognitive token": call["fused c"][0, 0].numpy(),
         "fused perceptual tokens": call["fused p"][0].flatten().numpy(),
+        **{name: x[0].flatten().numpy() for name, x in read_out.items()},
     }
     reads = {}
     for stream in STREAMS:
@@ -121,6 +146,7 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tupl
                 int(read.lengths[0]),
                 gates.get(stream, np.nan),
                 float(read.token_spread()[0, 0]),
+                float(read.own_place_weight()[0, 0]),
             )
     return tokens, reads
 
@@ -181,7 +207,7 @@ def main() -> None:
     # against a uniform read's, 1 / the entries read
     cue_entry = {}
     for stream, rows in reads.items():
-        weight, entries, gate, spread = np.array(rows).T
+        weight, entries, gate, spread, own_place = np.array(rows).T
         all_groups = {
             "all": np.ones(len(rows), bool),
             **cue_length_groups(acts_from, policy.config.n_action_steps),
@@ -194,6 +220,7 @@ def main() -> None:
                 "entries read": float(entries[group].mean()),
                 "gate on the retrieved": float(gate[group].mean()),
                 "spread over its tokens": float(spread[group].mean()),
+                "weight on its own place": float(own_place[group].mean()),
             }
             for name, group in all_groups.items()
         }
@@ -201,7 +228,8 @@ def main() -> None:
             f"  {stream} retrieval at the choice, weight on the first frame's entry: "
             + ", ".join(
                 f"{name} {v['weight']:.2f} (uniform {v['uniform']:.2f}, gate {v['gate on the retrieved']:.2f}, "
-                f"spread over its tokens {v['spread over its tokens']:.2f}, n={v['episodes']})"
+                f"spread over its tokens {v['spread over its tokens']:.2f}, "
+                f"on its own place {v['weight on its own place']:.3f}, n={v['episodes']})"
                 for name, v in cue_entry[stream].items()
             )
         )

@@ -45,11 +45,15 @@ PAPER = {
     "RememberColor5": (30, 22),
     "RememberColor9": (20, 15),
 }
-# name -> (memory_type, policy overrides); the last one is not the authors' training (memory_entry_gradient)
+# name -> (memory_type, policy overrides). The last three are not the authors' training: entry gradients
+# (memory_entry_gradient), a 4-head retrieval (the authors' block has one head) and retrieval queries and
+# keys placed by token (memory_token_positions).
 VARIANTS = {
     "memory": ("both", {}),
     "no memory": ("none", {}),
     "memory + entry gradient": ("both", {"memory_entry_gradient": "true"}),
+    "memory + 4 heads": ("both", {"memory_num_heads": "4"}),
+    "memory + token positions": ("both", {"memory_token_positions": "true"}),
 }
 # The cpu preset at the memory demo's settings: a call every 4 steps, chunks of 8, windows of 3 frames 4
 # steps apart and a burn-in of 3 more (24 steps back: the cue from any step of a 30-step episode), lr 1e-3,
