@@ -89,7 +89,7 @@ class StreamRead:
 class MemoryCall:
     """One model call: the frame the model saw and what each stream with memory read."""
 
-    images: Tensor  # [B, 3, H, W] the model's camera input, in [0, 1]
+    images: Tensor | None  # [B, 3, H, W] the model's camera input, in [0, 1]; None: a memory step run alone
     timestep: Tensor  # [B] the call's memory timestep (the entry it writes carries it)
     perceptual: StreamRead | None
     cognitive: StreamRead | None
@@ -151,6 +151,7 @@ class MemoryProbe:
 
     def _on_result(self, module, args, output) -> None:
         pending, self._pending = self._pending, None
+        images, self._images = self._images, None  # this call's frame: never a later call's
         if pending is None:
             return
         after = output[2]
@@ -166,7 +167,7 @@ class MemoryProbe:
             )
         self.calls.append(
             MemoryCall(
-                images=self._images.float().cpu(),
+                images=None if images is None else images.float().cpu(),
                 timestep=pending["timestep"].cpu(),
                 perceptual=reads["perceptual"],
                 cognitive=reads["cognitive"],

@@ -1,6 +1,7 @@
 """The memory experiments' skeleton (``experiment.Study``: record once, train once, one saved result per
 variant, a published table), run through two benchmarks at smoke size, one per env type."""
 
+import copy
 import json
 import subprocess
 import sys
@@ -73,6 +74,72 @@ def test_the_cue_probe_scores_each_held_out_episode_and_splits_them_by_cue_lengt
     assert groups["first call acts"].tolist() == [True, True, False, False]
     assert groups["first call all no-op"].tolist() == [False, False, True, True]
     assert list(cue_length_groups([1, 2], n_action_steps=4)) == ["first call acts"]  # empty groups left out
+
+
+def test_the_read_capacity_trains_the_read_alone_and_keeps_the_collected_steps(tmp_path):
+    import torch
+
+    from benchmarks.mikasa.read_capacity import (
+        ChoiceSteps,
+        head_inputs,
+        read_measures,
+        train_heads,
+        with_token_positions,
+    )
+    from helpers import make_policy
+
+    policy = make_policy(optimizer_lr=1e-2)
+    memory, E = policy.model.memory, 90
+    N, d_p, d_c = (
+        policy.model.cognition.num_perceptual_tokens,
+        policy.config.perceptual_dim,
+        policy.config.cognitive_dim,
+    )
+    torch.manual_seed(0)
+    slots = torch.arange(E) % 3
+    state = memory.empty_state(E)
+    # one entry (t=0) whose perceptual tokens carry the slot as a faint direction; the current tokens are noise
+    cue = torch.randn(E, N, d_p) + torch.eye(d_p)[slots][:, None, :]  # [E, N, d_p]
+    state.perceptual.entries[:, 0], state.perceptual.lengths[:] = cue, 1
+    state.cognitive.entries[:, 0], state.cognitive.lengths[:] = torch.randn(E, 1, d_c), 1
+    steps = ChoiceSteps(
+        state, torch.randn(E, 1, N, d_p), torch.randn(E, 1, 1, d_c), torch.full((E, 1), 8.0), slots, slots + 2
+    )
+    steps.save(tmp_path / "steps.pt")
+    loaded = ChoiceSteps.load(tmp_path / "steps.pt")
+    assert torch.equal(loaded.state.perceptual.entries[:, 0], cue) and torch.equal(loaded.slots, slots)
+    assert torch.equal(loaded.rows(torch.tensor([4, 1])).p, steps.p[[4, 1]])
+
+    args = types.SimpleNamespace(steps=200, every=200)
+    assert torch.equal(head_inputs("first entry", None, steps)["perceptual tokens"], cue.flatten(1))
+    _, current = train_heads("current", None, False, steps, 60, args, policy.config)
+    assert current[-1]["perceptual tokens"] < 65  # noise: nothing to name the slot by
+    before = {k: v.clone() for k, v in memory.state_dict().items()}
+    _, frozen = train_heads("fused", memory, False, steps, 60, args, policy.config)
+    assert frozen[-1]["perceptual tokens"] < 65  # an untrained read keeps too little of the faint cue
+    assert all(torch.equal(v, memory.state_dict()[k]) for k, v in before.items())  # the frozen read stays
+    trained_memory = copy.deepcopy(memory)
+    _, trained = train_heads("fused", trained_memory, True, steps, 60, args, policy.config)
+    assert trained[-1]["perceptual tokens"] > 75  # the read learns to carry what the entry holds
+    assert not torch.equal(
+        trained_memory.state_dict()["perceptual_stream.gate.proj.weight"],
+        before["perceptual_stream.gate.proj.weight"],
+    )
+    assert head_inputs("fused", trained_memory, steps)["perceptual tokens"].shape == (E, N * d_p)
+    placed = with_token_positions(memory)  # zero places: the same read until trained
+    assert (
+        placed.perceptual_stream.token_positions.shape == (N, d_p)
+        and memory.perceptual_stream.token_positions is None
+    )
+    with torch.no_grad():
+        assert torch.allclose(
+            head_inputs("fused", placed, steps)["perceptual tokens"],
+            head_inputs("fused", memory, steps)["perceptual tokens"],
+        )
+    measures = read_measures(trained_memory, steps)
+    assert measures["perceptual: weight on the first frame's entry"] == pytest.approx(1.0)  # the only entry
+    assert 0 < measures["perceptual: weight on its own place"] < 1
+    assert 0 < measures["gate on the retrieved: cognitive"] < 1
 
 
 def test_the_bar_plot_names_a_variant_missing_from_the_first_group(tmp_path, monkeypatch):

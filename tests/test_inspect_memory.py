@@ -47,6 +47,23 @@ def test_the_probe_changes_no_action():
     assert not policy.model.memory._forward_hooks and not policy.model.memory._forward_pre_hooks
 
 
+def test_a_memory_step_run_alone_is_recorded_without_an_image():
+    # a benchmark replays cached tokens through the PCMB: its call has no frame, not the last call's
+    policy = make_policy(n_action_steps=1, memory_length=3).eval()
+    frames = episode(policy, 2, batch_size=1)
+    memory = policy.model.memory
+    with MemoryProbe(policy) as probe, torch.inference_mode():
+        policy.select_action(frames[0], noise=noise_for(policy, 1, 0))
+        N, d_p, d_c = (
+            policy.model.cognition.num_perceptual_tokens,
+            policy.config.perceptual_dim,
+            policy.config.cognitive_dim,
+        )
+        memory(memory.empty_state(1), torch.randn(1, 1, N, d_p), torch.randn(1, 1, 1, d_c), torch.zeros(1, 1))
+    assert probe.calls[0].images.shape[0] == 1  # the model call's own frame
+    assert len(probe.calls) == 2 and probe.calls[1].images is None and probe.calls[1].perceptual is not None
+
+
 @pytest.mark.parametrize("consolidation", ["merge", "fifo"])
 def test_each_call_reads_a_distribution_over_the_banks_entries(consolidation):
     L = 3

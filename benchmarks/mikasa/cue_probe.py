@@ -70,7 +70,7 @@ def cue_tokens(policy, batch) -> dict[str, np.ndarray]:
     return {"cognitive token": c[0, 0].numpy(), "perceptual tokens": p[0].flatten().numpy()}
 
 
-def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tuple[dict, dict]:
+def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tuple[dict, dict, tuple]:
     """Roll the policy out up to its first model call once actions act: that call's tokens before and
     after the memory step and, per stream with a bank, what its retrieval wrote on the way (each layer's
     value projection of the first frame's entry, i.e. what a read could carry at most, and its
@@ -79,13 +79,16 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tupl
     (t=0, where the cue is in view), the number of entries it read, its gate's mean weight on what it
     retrieved (NaN without a gate), how evenly its queries spread over that entry's tokens
     (``StreamRead.token_spread``) and how much of it each query puts on its own place
-    (``StreamRead.own_place_weight``)."""
+    (``StreamRead.own_place_weight``); and that call's memory step's inputs (the banks, the current
+    tokens, the timestep: ``PerceptualCognitiveMemory.forward``'s positional arguments)."""
     calls = []
 
     def record(module, args, output):  # the memory's forward over one inference call (one frame)
         _, p, c, *_ = args
         fused_p, fused_c, _ = output
-        calls.append({"p": p[:, 0], "c": c[:, 0], "fused p": fused_p[:, 0], "fused c": fused_c[:, 0]})
+        calls.append(
+            {"p": p[:, 0], "c": c[:, 0], "fused p": fused_p[:, 0], "fused c": fused_c[:, 0], "inputs": args}
+        )
 
     gates = {}  # stream -> the gate's mean weight on the retrieved tokens at the latest call
     read_out = {}  # feature name -> what the latest call's retrieval wrote, before the gate
@@ -148,19 +151,25 @@ def choice_tokens(policy, pre, post, env, observation, instruction: str) -> tupl
                 float(read.token_spread()[0, 0]),
                 float(read.own_place_weight()[0, 0]),
             )
-    return tokens, reads
+    return tokens, reads, call["inputs"]
+
+
+def probe_parser(script: str, description: str, episodes: int) -> argparse.ArgumentParser:
+    """The command line of a probe of a checkpoint's rollouts (``script``: its ``__file__``): the checkpoint,
+    how many episodes from which seed, the task, where the scores go."""
+    parser = argparse.ArgumentParser(
+        description=description, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("--episodes", type=int, default=episodes)
+    parser.add_argument("--first-seed", type=int, default=5000)
+    parser.add_argument("--task", default="ShellGameTouch-VLA-v0")
+    parser.add_argument("--json", type=Path, default=results_path(script), help="where the scores go")
+    return parser
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("checkpoint", type=Path)
-    parser.add_argument("--episodes", type=int, default=120)
-    parser.add_argument("--first-seed", type=int, default=5000)
-    parser.add_argument("--task", default="ShellGameTouch-VLA-v0")
-    parser.add_argument("--json", type=Path, default=results_path(__file__), help="where the scores go")
-    args = parser.parse_args()
+    args = probe_parser(__file__, __doc__, episodes=120).parse_args()
     policy, pre, post = load_checkpoint(args.checkpoint)
     env = make_mikasa_env(args.task, wrist_camera=True)  # both cameras: the policy reads its image_key
     features: dict[str, dict[str, list]] = {"cue frame": {}, "first call once actions act": {}}
@@ -173,7 +182,7 @@ def main() -> None:
         acts_from.append(touch_scene(env.env).acts_from)
         instruction = env.task_description()
         cue = cue_tokens(policy, policy_batch([observation], [instruction], pre))
-        choice, read = choice_tokens(policy, pre, post, env, observation, instruction)
+        choice, read, _ = choice_tokens(policy, pre, post, env, observation, instruction)
         frames = {"cue frame": cue, "first call once actions act": choice}
         for stream, read_stats in read.items():
             reads.setdefault(stream, []).append(read_stats)
