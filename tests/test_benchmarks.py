@@ -105,8 +105,10 @@ def test_the_read_capacity_trains_the_read_alone_and_keeps_the_collected_steps(t
     steps = ChoiceSteps(
         state, torch.randn(E, 1, N, d_p), torch.randn(E, 1, 1, d_c), torch.full((E, 1), 8.0), slots, slots + 2
     )
-    steps.save(tmp_path / "steps.pt")
-    loaded = ChoiceSteps.load(tmp_path / "steps.pt")
+    steps.save(tmp_path / "steps.pt", "synthetic, seed 0")
+    loaded = ChoiceSteps.load(tmp_path / "steps.pt", "synthetic, seed 0")
+    with pytest.raises(ValueError, match=r"another run \('synthetic, seed 0'\), not of 'synthetic, seed 1'"):
+        ChoiceSteps.load(tmp_path / "steps.pt", "synthetic, seed 1")
     assert torch.equal(loaded.state.perceptual.entries[:, 0], cue) and torch.equal(loaded.slots, slots)
     assert torch.equal(loaded.rows(torch.tensor([4, 1])).p, steps.p[[4, 1]])
 

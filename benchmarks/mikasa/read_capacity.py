@@ -71,14 +71,19 @@ class ChoiceSteps:
             *(x[index] for x in (self.p, self.c, self.t, self.slots, self.acts_from)),
         )
 
-    def save(self, path: Path) -> None:
+    def save(self, path: Path, origin: str) -> None:
+        """To ``path``, with ``origin`` (where the steps came from: checkpoint, task, seeds)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         tensors = {"p": self.p, "c": self.c, "t": self.t, "slots": self.slots, "acts_from": self.acts_from}
-        torch.save({"state": self.state.state_dict(), **tensors}, path)
+        torch.save({"origin": origin, "state": self.state.state_dict(), **tensors}, path)
 
     @classmethod
-    def load(cls, path: Path) -> ChoiceSteps:
+    def load(cls, path: Path, origin: str) -> ChoiceSteps:
+        """The steps saved at ``path``, which must come from ``origin``."""
         saved = torch.load(path)
+        found = saved.pop("origin")
+        if found != origin:
+            raise ValueError(f"{path} holds the memory steps of another run ({found!r}), not of {origin!r}")
         return cls(MemoryState.from_state_dict(saved.pop("state")), **saved)
 
 
@@ -238,17 +243,16 @@ def main() -> None:
     policy, pre, post = load_checkpoint(args.checkpoint)
     if policy.config.memory_type != "both":
         raise ValueError(f"{args.checkpoint}: memory_type={policy.config.memory_type!r}; this needs 'both'")
+    origin = (
+        f"{args.checkpoint.resolve()} on {args.task}: {args.episodes} episodes from seed {args.first_seed}"
+    )
     if args.cache is not None and args.cache.exists():
-        steps = ChoiceSteps.load(args.cache)
-        if len(steps.slots) != args.episodes:
-            raise ValueError(
-                f"--cache {args.cache} holds {len(steps.slots)} episodes, not --episodes {args.episodes}"
-            )
+        steps = ChoiceSteps.load(args.cache, origin)
     else:
         print(f"rolling {args.episodes} episodes out to the choice, from seed {args.first_seed}")
         steps = collect(policy, pre, post, args.task, args.first_seed, args.episodes)
         if args.cache is not None:
-            steps.save(args.cache)
+            steps.save(args.cache, origin)
     n_train = 2 * args.episodes // 3
     groups = cue_length_groups(steps.acts_from[n_train:].tolist(), policy.config.n_action_steps)
     held_out = steps.rows(torch.arange(n_train, args.episodes))
