@@ -114,14 +114,14 @@ def test_the_read_capacity_trains_the_read_alone_and_keeps_the_collected_steps(t
 
     args = types.SimpleNamespace(steps=200, every=200)
     assert torch.equal(head_inputs("first entry", None, steps)["perceptual tokens"], cue.flatten(1))
-    _, current = train_heads("current", None, False, steps, 60, args, policy.config)
+    current = train_heads("current", None, False, steps, 60, args, policy.config)
     assert current[-1]["perceptual tokens"] < 65  # noise: nothing to name the slot by
     before = {k: v.clone() for k, v in memory.state_dict().items()}
-    _, frozen = train_heads("fused", memory, False, steps, 60, args, policy.config)
+    frozen = train_heads("fused", memory, False, steps, 60, args, policy.config)
     assert frozen[-1]["perceptual tokens"] < 65  # an untrained read keeps too little of the faint cue
     assert all(torch.equal(v, memory.state_dict()[k]) for k, v in before.items())  # the frozen read stays
     trained_memory = copy.deepcopy(memory)
-    _, trained = train_heads("fused", trained_memory, True, steps, 60, args, policy.config)
+    trained = train_heads("fused", trained_memory, True, steps, 60, args, policy.config)
     assert trained[-1]["perceptual tokens"] > 75  # the read learns to carry what the entry holds
     assert not torch.equal(
         trained_memory.state_dict()["perceptual_stream.gate.proj.weight"],

@@ -150,7 +150,7 @@ def train_heads(
     n_train: int,
     args,
     config,
-) -> tuple[nn.ModuleDict, list[dict]]:
+) -> list[dict]:
     """The two heads on ``source`` (``head_inputs``; and ``memory``'s weights when ``train_memory``) trained
     on the slot of the first ``n_train`` episodes; the held-out accuracy of each head every ``args.every``
     steps."""
@@ -195,7 +195,7 @@ def train_heads(
             )
             print(f"    step {step}: held out {curve[-1]}", flush=True)
             heads.train()
-    return heads, curve
+    return curve
 
 
 def read_measures(memory: PerceptualCognitiveMemory, steps: ChoiceSteps) -> dict[str, float]:
@@ -270,7 +270,7 @@ def main() -> None:
         ),
     ):
         print(f"  {name}:")
-        heads, curve = train_heads(source, memory, train_memory, steps, n_train, args, policy.config)
+        curve = train_heads(source, memory, train_memory, steps, n_train, args, policy.config)
         with torch.no_grad():
             x = head_inputs(source, memory, steps)
         row = {"curve": curve, "ridge probe": {}}
