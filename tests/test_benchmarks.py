@@ -217,3 +217,40 @@ def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
     assert row_line.startswith("| ShellGameTouch-VLA-v0, wrist camera, vision lr 0.0001 | no memory |")
     assert f"| {expert['success']:.1f}% |" in row_line and "88.0%, 33.0%" in row_line  # the dataset's expert
     assert (tmp_path / "results" / "memory_vs_none.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its_rollouts(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from benchmarks.mikasa.told_slot import SLOTS, TASK, TOLD, ToldTheSlot
+    from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
+    from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
+
+    work, results_dir = tmp_path / "work", tmp_path / "results"
+    args = ["--episodes", "2", "--steps", "2", "--eval-episodes", "1", "--output", str(work)]
+    benchmark("mikasa.told_slot", *args, "--results", str(results_dir))
+    results = json.loads((results_dir / "told_slot.json").read_text())
+    key = "ShellGameTouch-VLA-v0, wrist camera, vision lr 0.0001, told the slot"
+    assert set(results[key]) == set(TOLD)
+    for rollout in results[key].values():
+        assert rollout["episodes"] == 1 and rollout["seed"] == 4242424242
+        assert sum(rollout["outcomes"].values()) == pytest.approx(100.0)
+    assert results["experts"][key]["tried"] == 2  # seeds 0 and 1 both recorded: checked against the env below
+    run_dir = work / "train_shellgametouch_vla_v0_wrist_camera_vision_lr_0_0001_told_the_slot_no_memory"
+    config = json.loads((run_dir / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert config["memory_type"] == "none" and config["image_key"] == "observation.images.wrist"
+    data = work / "data_shellgametouch_vla_v0_wrist_camera_vision_lr_0_0001_told_the_slot"
+    recorded = LeRobotDataset(f"local/{data.name}", root=data)
+    env = make_mikasa_env(TASK)
+    try:
+        for episode in range(2):
+            env.reset(seed=episode)
+            official = env.task_description()
+            ball = SLOTS[touch_scene(env).right]
+            assert recorded.meta.episodes[episode]["tasks"] == [f"{official} Touch the {ball} cup."]
+            wrong = ToldTheSlot(env, shift=1).task_description()
+            assert wrong.startswith(official) and not wrong.endswith(f"the {ball} cup.")
+    finally:
+        env.close()
+    assert "| told a wrong mug |" in (results_dir / "told_slot.md").read_text()

@@ -1,0 +1,158 @@
+"""Does this preset choose the right mug when it is told which? ShellGameTouch-VLA-v0 with the answer in words.
+
+Records the scripted expert's demonstrations with each episode's instruction followed by the answer
+("... Touch the left cup.": the mug that hides the ball), lerobot-trains the ``cpu`` preset with
+``memory_type=none`` on them with ``memory_vs_none``'s settings (the hand camera and ``--vision-lr 1e-4`` by
+default: the setting at which that table's policies reach a mug most often), and rolls the checkpoint out
+in-process from the benchmark's seed with the same words (lerobot-eval gives a policy the env's own
+instruction only). Every frame names the right mug, so nothing needs remembering: the success rate bounds
+what a perfect memory of the cue could give this preset, camera, data and budget, and the breakdown says
+whether the choice or the reaching fails. The same checkpoint is then rolled out told a wrong mug (the next
+one along): a policy that goes where it is told moves its successes to "wrong target".
+
+    python -m benchmarks.mikasa.told_slot [--camera wrist] [--vision-lr 1e-4] [--steps 3000]
+        [--eval-episodes 100] [--output outputs/mikasa_told]
+
+Needs ``make mikasa``. Not part of CI: about 25 min of recording, 45-60 of training (one thread) and about
+10 per 100 evaluation episodes on a 2-core CPU. A dataset, checkpoint or rollout already in ``--output`` is
+reused.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import gymnasium as gym
+import torch
+from lerobot.utils.constants import OBS_IMAGES
+
+from benchmarks.harness import load_checkpoint, play_episode, study_parser
+from benchmarks.mikasa.memory_vs_none import (
+    ACTION_NOISE,
+    CAMERAS,
+    EVAL_SEED,
+    RECORD_SEED,
+    SETTINGS,
+    VARIANTS,
+    row_key,
+)
+from lerobot_policy_memoryvla.envs import MikasaEnv
+from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
+from lerobot_policy_memoryvla.envs.mikasa.env_config import OUTCOMES
+from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
+from lerobot_policy_memoryvla.experiment import Study, interval_cell, wilson_interval
+
+TASK = "ShellGameTouch-VLA-v0"
+# ShellGameTouch's mugs by its own names (mug_left, mug_center, mug_right), indexed by cup_with_ball_number
+SLOTS = ("left", "middle", "right")
+# the rollouts: the instruction names the mug `shift` places along from the one that hides the ball
+TOLD = {"told the right mug": 0, "told a wrong mug": 1}
+
+
+def told(instruction: str, slot: int) -> str:
+    """``instruction`` followed by the answer: which mug (an index into SLOTS) to touch."""
+    if not 0 <= slot < len(SLOTS):
+        raise ValueError(f"slot must index SLOTS {SLOTS}; got {slot}")
+    return f"{instruction} Touch the {SLOTS[slot]} cup."
+
+
+class ToldTheSlot(gym.Wrapper):
+    """A ShellGameTouch env whose instruction, once reset, also names a mug: the one that hides the ball
+    (``shift`` 0) or the one ``shift`` places along from it."""
+
+    def __init__(self, env: gym.Env, shift: int = 0):
+        super().__init__(env)
+        self.shift = shift
+
+    def task_description(self) -> str:
+        slot = (touch_scene(self.env).right + self.shift) % len(SLOTS)
+        return told(self.env.get_wrapper_attr("task_description")(), slot)
+
+
+@dataclass
+class ToldSlotMikasaEnv(MikasaEnv):
+    """``MikasaEnv`` whose envs name the right mug in their instruction (for the recorder)."""
+
+    def make_env(self, task: str) -> ToldTheSlot:
+        return ToldTheSlot(super().make_env(task))
+
+
+def roll_out(checkpoint: Path, outcome_log: Path, episodes: int, first_seed: int, shift: int) -> dict:
+    """``checkpoint`` on ``episodes`` episodes from ``first_seed``, told the mug ``shift`` places along from
+    the right one, as lerobot-eval runs a policy (one env, ``select_action``, the episode ending at
+    success): success with its interval and the outcome shares."""
+    policy, pre, post = load_checkpoint(checkpoint)
+    outcome_log.unlink(missing_ok=True)
+    env = ToldTheSlot(make_mikasa_env(TASK, wrist_camera=True, outcome_log=str(outcome_log)), shift)
+    for seed in range(first_seed, first_seed + episodes):
+        torch.manual_seed(seed)  # the diffusion noise, per episode: a rerun gives the same outcomes
+        observation, _ = env.reset(seed=seed)
+        policy.reset()
+        play_episode(policy, pre, post, env, observation, env.task_description())
+    env.close()
+    lines = [json.loads(line) for line in outcome_log.read_text().splitlines()]
+    successes, outcomes = sum(line["success"] for line in lines), Counter(line["outcome"] for line in lines)
+    return {
+        "success": 100 * successes / len(lines),
+        "interval": wilson_interval(successes, len(lines)),
+        "episodes": len(lines),
+        "seed": first_seed,
+        "outcomes": {key: 100 * outcomes[key] / len(lines) for key in OUTCOMES},
+    }
+
+
+def table(rows: dict) -> str:
+    lines = [
+        "| rollout | success (95% interval) | episodes | right target, not held | wrong target | none reached |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        o = r["outcomes"]
+        lines.append(
+            f"| {name} | {interval_cell(r)} | {r['episodes']} | {o['right target not held']:.1f}% | "
+            f"{o['wrong target']:.1f}% | {o['none reached']:.1f}% |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = study_parser(__file__, __doc__, "outputs/mikasa_told", 3000)
+    parser.add_argument("--camera", default="wrist", choices=CAMERAS, help="the camera the policy reads")
+    parser.add_argument("--vision-lr", type=float, default=1e-4, help="the vision backbones' lr")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads of lerobot-train")
+    parser.add_argument("--name", default="told_slot", help="results/<name>.{json,md}")
+    args = parser.parse_args()
+    study = Study(args.output, args.results, args.name)
+    key = f"{row_key(TASK, args.camera, args.vision_lr)}, told the slot"
+    dataset = study.dataset(
+        ToldSlotMikasaEnv(task=TASK, end_on_success=False, wrist_camera=args.camera == "wrist"),
+        args.episodes,
+        seed=RECORD_SEED,
+        name=key,
+        action_noise=ACTION_NOISE,
+    )
+    memory_type, _ = VARIANTS["no memory"]
+    overrides = {"image_key": f"{OBS_IMAGES}.{args.camera}", "vision_lr": f"{args.vision_lr:g}"}
+    settings = replace(
+        SETTINGS,
+        steps=args.steps,
+        threads=args.threads,
+        policy_overrides={**SETTINGS.policy_overrides, **overrides},
+    ).with_memory_type(memory_type)
+    checkpoint = study.checkpoint(dataset, f"{key} no memory", settings)
+    tag = checkpoint.parents[2].name.removeprefix("train_")
+    for name, shift in TOLD.items():
+        log = args.output / f"rollout_{tag}_shift_{shift}_outcomes.jsonl"
+        study.variant(
+            key,
+            name,
+            run=lambda log=log, shift=shift: roll_out(checkpoint, log, args.eval_episodes, EVAL_SEED, shift),
+        )
+    study.publish(table(study.results[key]))
+
+
+if __name__ == "__main__":
+    main()
