@@ -92,6 +92,7 @@ class MemoryVLAPromptTokenizerStep(TokenizerProcessorStep):
         if source is not None:
             self._adopt(source)
         self._warned_empty_task = False
+        self._warned_cut = False
 
     def get_task(self, transition: EnvTransition) -> list[str]:
         data = transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
@@ -139,6 +140,16 @@ class MemoryVLAPromptTokenizerStep(TokenizerProcessorStep):
         input_ids = torch.full((len(texts), self.max_length), pad, dtype=torch.long)
         attention_mask = torch.zeros((len(texts), self.max_length), dtype=torch.long)
         for row, encoding in enumerate(encodings):
+            if not self._warned_cut and len(encoding.ids) > self.max_length - 2:
+                # Allowed (the cognitive token still comes at EOS), but whatever the cut part says is lost.
+                logging.warning(
+                    "The prompt of %r is %d tokens with BOS and EOS, more than max_length=%d: its end is cut "
+                    "(raise --policy.tokenizer_max_length to keep it).",
+                    texts[row],
+                    len(encoding.ids) + 2,
+                    self.max_length,
+                )
+                self._warned_cut = True
             ids = [bos, *encoding.ids[: self.max_length - 2], eos]
             input_ids[row, : len(ids)] = torch.tensor(ids)
             attention_mask[row, : len(ids)] = 1

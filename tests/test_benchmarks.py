@@ -221,15 +221,17 @@ def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
 
 @pytest.mark.slow
 def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its_rollouts(tmp_path):
+    import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from benchmarks.mikasa.told_slot import SLOTS, TASK, TOLD, ToldTheSlot
+    from benchmarks.harness import load_checkpoint, policy_batch
+    from benchmarks.mikasa.told_slot import SLOTS, TASK, TOLD, ToldTheSlot, first_call_move, told
     from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
     from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
 
     work, results_dir = tmp_path / "work", tmp_path / "results"
-    args = ["--episodes", "2", "--steps", "2", "--eval-episodes", "1", "--output", str(work)]
-    benchmark("mikasa.told_slot", *args, "--results", str(results_dir))
+    args = ["--episodes", "2", "--steps", "2", "--eval-episodes", "1", "--effect-episodes", "3"]
+    benchmark("mikasa.told_slot", *args, "--output", str(work), "--results", str(results_dir))
     results = json.loads((results_dir / "told_slot.json").read_text())
     key = "ShellGameTouch-VLA-v0, wrist camera, vision lr 0.0001, told the slot"
     assert set(results[key]) == set(TOLD)
@@ -246,11 +248,31 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
     try:
         for episode in range(2):
             env.reset(seed=episode)
-            official = env.task_description()
             ball = SLOTS[touch_scene(env).right]
-            assert recorded.meta.episodes[episode]["tasks"] == [f"{official} Touch the {ball} cup."]
+            assert recorded.meta.episodes[episode]["tasks"] == [f"Touch the {ball} cup."]
             wrong = ToldTheSlot(env, shift=1).task_description()
-            assert wrong.startswith(official) and not wrong.endswith(f"the {ball} cup.")
+            assert wrong.startswith("Touch the ") and wrong != f"Touch the {ball} cup."
     finally:
         env.close()
-    assert "| told a wrong mug |" in (results_dir / "told_slot.md").read_text()
+    effect = results[f"{key}, instruction effect"]["first call once actions act"]
+    assert effect["episodes"] == 3 and effect["seed"] == 4242424242
+    for score in ("cognitive token names the told mug", "first call heads for the told mug"):
+        assert 0 <= effect[score] <= 100
+    assert effect["cognitive token: answers apart / episodes apart"] > 0  # the three answers' tokens differ
+    # the same frame and noise draw give the same move, another draw another: the move ratio's two terms
+    policy, pre, post = load_checkpoint(run_dir / "checkpoints" / "last" / "pretrained_model")
+    env = make_mikasa_env(TASK, wrist_camera=True)
+    try:
+        observation, _ = env.reset(seed=0)
+        batch = policy_batch([observation], [told(0)], pre)
+        prompts = [
+            policy_batch([observation], [told(k)], pre)["observation.language.tokens"] for k in range(3)
+        ]
+        assert not any(torch.equal(prompts[i], prompts[j]) for i, j in ((0, 1), (1, 2), (0, 2)))  # none cut
+        move = first_call_move(policy, post, batch, noise_seed=5)
+        assert move.shape == (2,) and np.array_equal(move, first_call_move(policy, post, batch, noise_seed=5))
+        assert not np.array_equal(move, first_call_move(policy, post, batch, noise_seed=6))
+    finally:
+        env.close()
+    markdown = (results_dir / "told_slot.md").read_text()
+    assert "| told a wrong mug |" in markdown and "first call heads for the told mug" in markdown

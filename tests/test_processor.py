@@ -1,5 +1,7 @@
 """Pre/post-processors: Prismatic prompt tokenisation, resizing, quantile normalisation, gripper handling."""
 
+import logging
+
 import numpy as np
 import pytest
 import torch
@@ -42,12 +44,18 @@ def test_prompt_is_bos_prismatic_prompt_eos_then_right_padding():
     assert PROMPT_TEMPLATE.format("x") == "In: What action should the robot take to x?\nOut: "
 
 
-def test_long_prompts_are_cut_but_keep_eos():
+def test_long_prompts_are_cut_but_keep_eos_and_say_so_once(caplog):
     tokenizer = build_byte_level_tokenizer()
-    step = MemoryVLAPromptTokenizerStep(tokenizer=tokenizer, max_length=16)
-    out = step._tokenize_text(["a very long instruction that cannot fit"])
+    with caplog.at_level(logging.WARNING):
+        MemoryVLAPromptTokenizerStep(tokenizer=tokenizer, max_length=64)._tokenize_text(["go"])
+        assert not caplog.records  # nothing cut, nothing said
+        step = MemoryVLAPromptTokenizerStep(tokenizer=tokenizer, max_length=16)
+        out = step._tokenize_text(["a very long instruction that cannot fit", "another"])
+        step._tokenize_text(["a third"])
     assert out["attention_mask"].all()
     assert out["input_ids"][0, -1] == tokenizer.eos_token_id
+    [warning] = [record.getMessage() for record in caplog.records]  # once: training would say it every batch
+    assert "'a very long instruction that cannot fit'" in warning and "max_length=16" in warning
 
 
 def test_tokenizer_without_bos_or_pad_uses_eos():

@@ -1,14 +1,17 @@
 """Does this preset choose the right mug when it is told which? ShellGameTouch-VLA-v0 with the answer in words.
 
-Records the scripted expert's demonstrations with each episode's instruction followed by the answer
-("... Touch the left cup.": the mug that hides the ball), lerobot-trains the ``cpu`` preset with
+Records the scripted expert's demonstrations with each episode's instruction replaced by its answer
+("Touch the left cup.": the mug that hides the ball; the official instruction and the answer together
+would not fit the ``cpu`` preset's 112-token prompt, whose end would be cut), lerobot-trains the ``cpu`` preset with
 ``memory_type=none`` on them with ``memory_vs_none``'s settings (the hand camera and ``--vision-lr 1e-4`` by
 default: the setting at which that table's policies reach a mug most often), and rolls the checkpoint out
 in-process from the benchmark's seed with the same words (lerobot-eval gives a policy the env's own
 instruction only). Every frame names the right mug, so nothing needs remembering: the success rate bounds
 what a perfect memory of the cue could give this preset, camera, data and budget, and the breakdown says
 whether the choice or the reaching fails. The same checkpoint is then rolled out told a wrong mug (the next
-one along): a policy that goes where it is told moves its successes to "wrong target".
+one along): a policy that goes where it is told moves its successes to "wrong target". Last, at the first
+call once actions act, each episode's frame is given with each of the three answers (``instruction_effect``):
+does the cognitive token name the told mug, and do the first call's actions head for it?
 
     python -m benchmarks.mikasa.told_slot [--camera wrist] [--vision-lr 1e-4] [--steps 3000]
         [--eval-episodes 100] [--output outputs/mikasa_told]
@@ -26,10 +29,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import torch
 from lerobot.utils.constants import OBS_IMAGES
 
-from benchmarks.harness import load_checkpoint, play_episode, study_parser
+from benchmarks.harness import load_checkpoint, play_episode, policy_batch, study_parser
+from benchmarks.mikasa.cue_probe import cue_tokens, ridge_hits
 from benchmarks.mikasa.memory_vs_none import (
     ACTION_NOISE,
     CAMERAS,
@@ -52,15 +57,15 @@ SLOTS = ("left", "middle", "right")
 TOLD = {"told the right mug": 0, "told a wrong mug": 1}
 
 
-def told(instruction: str, slot: int) -> str:
-    """``instruction`` followed by the answer: which mug (an index into SLOTS) to touch."""
+def told(slot: int) -> str:
+    """The instruction that answers the task: which mug (an index into SLOTS) to touch."""
     if not 0 <= slot < len(SLOTS):
         raise ValueError(f"slot must index SLOTS {SLOTS}; got {slot}")
-    return f"{instruction} Touch the {SLOTS[slot]} cup."
+    return f"Touch the {SLOTS[slot]} cup."
 
 
 class ToldTheSlot(gym.Wrapper):
-    """A ShellGameTouch env whose instruction, once reset, also names a mug: the one that hides the ball
+    """A ShellGameTouch env whose instruction, once reset, names a mug: the one that hides the ball
     (``shift`` 0) or the one ``shift`` places along from it."""
 
     def __init__(self, env: gym.Env, shift: int = 0):
@@ -69,7 +74,7 @@ class ToldTheSlot(gym.Wrapper):
 
     def task_description(self) -> str:
         slot = (touch_scene(self.env).right + self.shift) % len(SLOTS)
-        return told(self.env.get_wrapper_attr("task_description")(), slot)
+        return told(slot)
 
 
 @dataclass
@@ -104,6 +109,63 @@ def roll_out(checkpoint: Path, outcome_log: Path, episodes: int, first_seed: int
     }
 
 
+def first_call_move(policy, post, batch: dict, noise_seed: int) -> np.ndarray:
+    """The horizontal translation [2] that a fresh policy's first call commands over its n_action_steps
+    actions (pd_ee_delta_pose: world-aligned deltas), its diffusion noise drawn from ``noise_seed``."""
+    policy.reset()
+    torch.manual_seed(noise_seed)
+    with torch.inference_mode():
+        actions = [post(policy.select_action(batch))[0] for _ in range(policy.config.n_action_steps)]
+    return torch.stack(actions)[:, :2].sum(0).numpy()  # [n_action_steps, 7] -> x, y summed
+
+
+def instruction_effect(checkpoint: Path, episodes: int, first_seed: int) -> dict:
+    """What the told mug changes, at the first step whose actions act (the arm held still through the cue):
+    the same frame is given with each of the three answers. Scores, over ``episodes`` episodes:
+    the told mug named by a ridge probe of the cognitive token (fitted on the first 2/3 of the episodes, all
+    three answers each; chance 33%); how far apart the three answers' cognitive tokens lie, over how far the
+    same answer's lie in two successive episodes; whether the first call's horizontal move heads for the
+    told mug (the closest of the three in angle from the TCP; chance about 33%); and how far that move
+    shifts between answers, over how far it shifts between two noise draws for the same answer."""
+    policy, pre, post = load_checkpoint(checkpoint)
+    env = make_mikasa_env(TASK, wrist_camera=True)
+    tokens, heads, answer_shift, noise_shift = [], [], [], []
+    for seed in range(first_seed, first_seed + episodes):
+        observation, _ = env.reset(seed=seed)
+        for _ in range(touch_scene(env).acts_from):  # the cue: actions do nothing until acts_from
+            observation, *_ = env.step(np.zeros(env.action_space.shape, np.float32))
+        scene = touch_scene(env)
+        to_mugs = np.stack([scene.candidates[i][:2] - scene.tcp[:2] for i in range(len(SLOTS))])  # [3, 2]
+        to_mugs /= np.linalg.norm(to_mugs, axis=1, keepdims=True)
+        batches = [policy_batch([observation], [told(k)], pre) for k in range(3)]
+        tokens.append([cue_tokens(policy, batch)["cognitive token"] for batch in batches])  # 3 x [d_c]
+        moves = np.stack([first_call_move(policy, post, batch, noise_seed=seed) for batch in batches])
+        heads += [int((to_mugs @ move).argmax()) == k for k, move in enumerate(moves)]
+        answer_shift.append(
+            np.mean([np.linalg.norm(moves[i] - moves[j]) for i, j in ((0, 1), (1, 2), (0, 2))])
+        )
+        again = first_call_move(policy, post, batches[0], noise_seed=seed + 1)
+        noise_shift.append(np.linalg.norm(moves[0] - again))
+    env.close()
+    c = np.array(tokens, dtype=np.float64)  # [episodes, 3, d_c]
+    n_train = 2 * episodes // 3
+    between_answers = np.mean(
+        [np.linalg.norm(c[:, i] - c[:, j], axis=1).mean() for i, j in ((0, 1), (1, 2), (0, 2))]
+    )
+    between_episodes = np.linalg.norm(c[1:] - c[:-1], axis=2).mean()
+    hits = ridge_hits(c.reshape(-1, c.shape[2]), np.tile(np.arange(3), episodes), 3 * n_train)
+    return {
+        "episodes": episodes,
+        "seed": first_seed,
+        "cognitive token names the told mug": 100 * float(hits.mean()),
+        "cognitive token: answers apart / episodes apart": float(between_answers / between_episodes),
+        "first call heads for the told mug": 100 * float(np.mean(heads)),
+        "first call's move: answers apart / noise draws apart": float(
+            np.mean(answer_shift) / np.mean(noise_shift)
+        ),
+    }
+
+
 def table(rows: dict) -> str:
     lines = [
         "| rollout | success (95% interval) | episodes | right target, not held | wrong target | none reached |",
@@ -124,6 +186,7 @@ def main() -> None:
     parser.add_argument("--vision-lr", type=float, default=1e-4, help="the vision backbones' lr")
     parser.add_argument("--threads", type=int, default=None, help="torch threads of lerobot-train")
     parser.add_argument("--name", default="told_slot", help="results/<name>.{json,md}")
+    parser.add_argument("--effect-episodes", type=int, default=60, help="episodes of instruction_effect")
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
     key = f"{row_key(TASK, args.camera, args.vision_lr)}, told the slot"
@@ -151,7 +214,19 @@ def main() -> None:
             name,
             run=lambda log=log, shift=shift: roll_out(checkpoint, log, args.eval_episodes, EVAL_SEED, shift),
         )
-    study.publish(table(study.results[key]))
+    effect = study.variant(
+        f"{key}, instruction effect",
+        "first call once actions act",
+        run=lambda: instruction_effect(checkpoint, args.effect_episodes, EVAL_SEED),
+    )
+    effect_lines = [
+        f"- {name}: {value:.2f}" for name, value in effect.items() if name not in ("episodes", "seed")
+    ]
+    study.publish(
+        table(study.results[key])
+        + f"\n\nThe told mug at the first call once actions act ({effect['episodes']} episodes from {EVAL_SEED}):\n"
+        + "\n".join(effect_lines)
+    )
 
 
 if __name__ == "__main__":
