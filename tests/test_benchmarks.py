@@ -225,7 +225,7 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from benchmarks.harness import load_checkpoint, policy_batch
-    from benchmarks.mikasa.told_slot import SLOTS, TASK, TOLD, ToldTheSlot, first_call_move, told
+    from benchmarks.mikasa.told_slot import PAIRS, SLOTS, TASK, TOLD, ToldTheSlot, first_call_move, told
     from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
     from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
 
@@ -268,7 +268,7 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
         prompts = [
             policy_batch([observation], [told(k)], pre)["observation.language.tokens"] for k in range(3)
         ]
-        assert not any(torch.equal(prompts[i], prompts[j]) for i, j in ((0, 1), (1, 2), (0, 2)))  # none cut
+        assert not any(torch.equal(prompts[i], prompts[j]) for i, j in PAIRS)  # none cut
         move = first_call_move(policy, post, batch, noise_seed=5)
         assert move.shape == (2,) and np.array_equal(move, first_call_move(policy, post, batch, noise_seed=5))
         assert not np.array_equal(move, first_call_move(policy, post, batch, noise_seed=6))

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from dataclasses import dataclass, replace
+from itertools import combinations
 from pathlib import Path
 
 import gymnasium as gym
@@ -53,6 +54,7 @@ from lerobot_policy_memoryvla.experiment import Study, interval_cell, wilson_int
 TASK = "ShellGameTouch-VLA-v0"
 # ShellGameTouch's mugs by its own names (mug_left, mug_center, mug_right), indexed by cup_with_ball_number
 SLOTS = ("left", "middle", "right")
+PAIRS = tuple(combinations(range(len(SLOTS)), 2))  # every two answers, for how far apart they lie
 # the rollouts: the instruction names the mug `shift` places along from the one that hides the ball
 TOLD = {"told the right mug": 0, "told a wrong mug": 1}
 
@@ -137,23 +139,19 @@ def instruction_effect(checkpoint: Path, episodes: int, first_seed: int) -> dict
         scene = touch_scene(env)
         to_mugs = np.stack([scene.candidates[i][:2] - scene.tcp[:2] for i in range(len(SLOTS))])  # [3, 2]
         to_mugs /= np.linalg.norm(to_mugs, axis=1, keepdims=True)
-        batches = [policy_batch([observation], [told(k)], pre) for k in range(3)]
+        batches = [policy_batch([observation], [told(k)], pre) for k in range(len(SLOTS))]
         tokens.append([cue_tokens(policy, batch)["cognitive token"] for batch in batches])  # 3 x [d_c]
         moves = np.stack([first_call_move(policy, post, batch, noise_seed=seed) for batch in batches])
         heads += [int((to_mugs @ move).argmax()) == k for k, move in enumerate(moves)]
-        answer_shift.append(
-            np.mean([np.linalg.norm(moves[i] - moves[j]) for i, j in ((0, 1), (1, 2), (0, 2))])
-        )
+        answer_shift.append(np.mean([np.linalg.norm(moves[i] - moves[j]) for i, j in PAIRS]))
         again = first_call_move(policy, post, batches[0], noise_seed=seed + 1)
         noise_shift.append(np.linalg.norm(moves[0] - again))
     env.close()
     c = np.array(tokens, dtype=np.float64)  # [episodes, 3, d_c]
     n_train = 2 * episodes // 3
-    between_answers = np.mean(
-        [np.linalg.norm(c[:, i] - c[:, j], axis=1).mean() for i, j in ((0, 1), (1, 2), (0, 2))]
-    )
+    between_answers = np.mean([np.linalg.norm(c[:, i] - c[:, j], axis=1).mean() for i, j in PAIRS])
     between_episodes = np.linalg.norm(c[1:] - c[:-1], axis=2).mean()
-    hits = ridge_hits(c.reshape(-1, c.shape[2]), np.tile(np.arange(3), episodes), 3 * n_train)
+    hits = ridge_hits(c.reshape(-1, c.shape[2]), np.tile(np.arange(len(SLOTS)), episodes), 3 * n_train)
     return {
         "episodes": episodes,
         "seed": first_seed,
