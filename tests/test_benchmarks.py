@@ -231,17 +231,35 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
 
     work, results_dir = tmp_path / "work", tmp_path / "results"
     args = ["--episodes", "2", "--steps", "2", "--eval-episodes", "1", "--effect-episodes", "3"]
-    benchmark("mikasa.told_slot", *args, "--output", str(work), "--results", str(results_dir))
+    variants = ("no memory", "memory")
+    benchmark(
+        "mikasa.told_slot",
+        *args,
+        "--variants",
+        ",".join(variants),
+        "--output",
+        str(work),
+        "--results",
+        str(results_dir),
+    )
     results = json.loads((results_dir / "told_slot.json").read_text())
     key = "ShellGameTouch-VLA-v0, wrist camera, vision lr 0.0001, told the slot"
-    assert set(results[key]) == set(TOLD)
-    for rollout in results[key].values():
-        assert rollout["episodes"] == 1 and rollout["seed"] == 4242424242
-        assert sum(rollout["outcomes"].values()) == pytest.approx(100.0)
+    assert set(results[key]) == set(variants)
+    for variant in variants:
+        assert set(results[key][variant]) == set(TOLD)
+        for rollout in results[key][variant].values():
+            assert rollout["episodes"] == 1 and rollout["seed"] == 4242424242
+            assert sum(rollout["outcomes"].values()) == pytest.approx(100.0)
     assert results["experts"][key]["tried"] == 2  # seeds 0 and 1 both recorded: checked against the env below
-    run_dir = work / "train_shellgametouch_vla_v0_wrist_camera_vision_lr_0_0001_told_the_slot_no_memory"
-    config = json.loads((run_dir / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
-    assert config["memory_type"] == "none" and config["image_key"] == "observation.images.wrist"
+    runs = {
+        v: work / f"train_shellgametouch_vla_v0_wrist_camera_vision_lr_0_0001_told_the_slot_{v}"
+        for v in ("no_memory", "memory")
+    }
+    for trained, memory_type in zip(runs.values(), ("none", "both"), strict=True):
+        config = json.loads(
+            (trained / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text()
+        )
+        assert config["memory_type"] == memory_type and config["image_key"] == "observation.images.wrist"
     data = work / "data_shellgametouch_vla_v0_wrist_camera_vision_lr_0_0001_told_the_slot"
     recorded = LeRobotDataset(f"local/{data.name}", root=data)
     env = make_mikasa_env(TASK)
@@ -254,13 +272,16 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
             assert wrong.startswith("Touch the ") and wrong != f"Touch the {ball} cup."
     finally:
         env.close()
-    effect = results[f"{key}, instruction effect"]["first call once actions act"]
-    assert effect["episodes"] == 3 and effect["seed"] == 4242424242
-    for score in ("cognitive token names the told mug", "first call heads for the told mug"):
-        assert 0 <= effect[score] <= 100
-    assert effect["cognitive token: answers apart / episodes apart"] > 0  # the three answers' tokens differ
+    assert set(results[f"{key}, instruction effect"]) == set(variants)
+    for effect in results[f"{key}, instruction effect"].values():
+        assert effect["episodes"] == 3 and effect["seed"] == 4242424242
+        for score in ("cognitive token names the told mug", "first call heads for the told mug"):
+            assert 0 <= effect[score] <= 100
+        assert (
+            effect["cognitive token: answers apart / episodes apart"] > 0
+        )  # the three answers' tokens differ
     # the same frame and noise draw give the same move, another draw another: the move ratio's two terms
-    policy, pre, post = load_checkpoint(run_dir / "checkpoints" / "last" / "pretrained_model")
+    policy, pre, post = load_checkpoint(runs["no_memory"] / "checkpoints" / "last" / "pretrained_model")
     env = make_mikasa_env(TASK, wrist_camera=True)
     try:
         observation, _ = env.reset(seed=0)
@@ -275,4 +296,5 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
     finally:
         env.close()
     markdown = (results_dir / "told_slot.md").read_text()
-    assert "| told a wrong mug |" in markdown and "first call heads for the told mug" in markdown
+    assert "| no memory | told a wrong mug |" in markdown and "| memory | told the right mug |" in markdown
+    assert "first call heads for the told mug" in markdown

@@ -2,19 +2,22 @@
 
 Records the scripted expert's demonstrations with each episode's instruction replaced by its answer
 ("Touch the left cup.": the mug that hides the ball; the official instruction and the answer together
-would not fit the ``cpu`` preset's 112-token prompt, whose end would be cut), lerobot-trains the ``cpu`` preset with
-``memory_type=none`` on them with ``memory_vs_none``'s settings (the hand camera and ``--vision-lr 1e-4`` by
-default: the setting at which that table's policies reach a mug most often), and rolls the checkpoint out
-in-process from the benchmark's seed with the same words (lerobot-eval gives a policy the env's own
-instruction only). Every frame names the right mug, so nothing needs remembering: the success rate bounds
-what a perfect memory of the cue could give this preset, camera, data and budget, and the breakdown says
-whether the choice or the reaching fails. The same checkpoint is then rolled out told a wrong mug (the next
-one along): a policy that goes where it is told moves its successes to "wrong target". Last, at the first
-call once actions act, each episode's frame is given with each of the three answers (``instruction_effect``):
-does the cognitive token name the told mug, and do the first call's actions head for it?
+would not fit the ``cpu`` preset's 112-token prompt, whose end would be cut), lerobot-trains the ``cpu``
+preset on them with ``memory_vs_none``'s settings (the hand camera and ``--vision-lr 1e-4`` by default: the
+setting at which that table's policies reach a mug most often), once per variant of ``memory_vs_none``
+(``--variants``; ``memory_type=none`` by default), and rolls each checkpoint out in-process from the
+benchmark's seed with the same words (lerobot-eval gives a policy the env's own instruction only). Every
+frame names the right mug, so nothing needs remembering: the policy without memory bounds what a perfect
+memory of the cue could give this preset, camera, data and budget, and the breakdown says whether the
+choice or the reaching fails. A variant with memory, told the same, measures what the memory machinery
+itself costs or adds (its bank holds nothing that the words do not say). Each checkpoint is then rolled out
+told a wrong mug (the next one along): a policy that goes where it is told moves its successes to "wrong
+target". Last, at the first call once actions act, each episode's frame is given with each of the three
+answers (``instruction_effect``, with a fresh bank): does the VLM's cognitive token name the told mug, and
+do the first call's actions head for it?
 
-    python -m benchmarks.mikasa.told_slot [--camera wrist] [--vision-lr 1e-4] [--steps 3000]
-        [--eval-episodes 100] [--output outputs/mikasa_told]
+    python -m benchmarks.mikasa.told_slot [--variants "no memory,memory"] [--camera wrist] [--vision-lr 1e-4]
+        [--steps 3000] [--eval-episodes 100] [--output outputs/mikasa_told]
 
 Needs ``make mikasa``. Not part of CI: about 25 min of recording, 45-60 of training (one thread) and about
 10 per 100 evaluation episodes on a 2-core CPU. A dataset, checkpoint or rollout already in ``--output`` is
@@ -166,15 +169,17 @@ def instruction_effect(checkpoint: Path, episodes: int, first_seed: int) -> dict
 
 def table(rows: dict) -> str:
     lines = [
-        "| rollout | success (95% interval) | episodes | right target, not held | wrong target | none reached |",
-        "|---|---|---|---|---|---|",
+        "| policy | rollout | success (95% interval) | episodes | right target, not held | wrong target "
+        "| none reached |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for name, r in rows.items():
-        o = r["outcomes"]
-        lines.append(
-            f"| {name} | {interval_cell(r)} | {r['episodes']} | {o['right target not held']:.1f}% | "
-            f"{o['wrong target']:.1f}% | {o['none reached']:.1f}% |"
-        )
+    for variant, rollouts in rows.items():
+        for name, r in rollouts.items():
+            o = r["outcomes"]
+            lines.append(
+                f"| {variant} | {name} | {interval_cell(r)} | {r['episodes']} | "
+                f"{o['right target not held']:.1f}% | {o['wrong target']:.1f}% | {o['none reached']:.1f}% |"
+            )
     return "\n".join(lines)
 
 
@@ -183,11 +188,15 @@ def main() -> None:
     parser.add_argument("--camera", default="wrist", choices=CAMERAS, help="the camera the policy reads")
     parser.add_argument("--vision-lr", type=float, default=1e-4, help="the vision backbones' lr")
     parser.add_argument("--threads", type=int, default=None, help="torch threads of lerobot-train")
+    parser.add_argument(
+        "--variants", default="no memory", help=f"comma-separated, of {list(VARIANTS)}: the policies told"
+    )
     parser.add_argument("--name", default="told_slot", help="results/<name>.{json,md}")
     parser.add_argument("--effect-episodes", type=int, default=60, help="episodes of instruction_effect")
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
     key = f"{row_key(TASK, args.camera, args.vision_lr)}, told the slot"
+    effect_key = f"{key}, instruction effect"
     dataset = study.dataset(
         ToldSlotMikasaEnv(task=TASK, end_on_success=False, wrist_camera=args.camera == "wrist"),
         args.episodes,
@@ -195,35 +204,46 @@ def main() -> None:
         name=key,
         action_noise=ACTION_NOISE,
     )
-    memory_type, _ = VARIANTS["no memory"]
-    overrides = {"image_key": f"{OBS_IMAGES}.{args.camera}", "vision_lr": f"{args.vision_lr:g}"}
-    settings = replace(
-        SETTINGS,
-        steps=args.steps,
-        threads=args.threads,
-        policy_overrides={**SETTINGS.policy_overrides, **overrides},
-    ).with_memory_type(memory_type)
-    checkpoint = study.checkpoint(dataset, f"{key} no memory", settings)
-    tag = checkpoint.parents[2].name.removeprefix("train_")
-    for name, shift in TOLD.items():
-        log = args.output / f"rollout_{tag}_shift_{shift}_outcomes.jsonl"
+    row_overrides = {"image_key": f"{OBS_IMAGES}.{args.camera}", "vision_lr": f"{args.vision_lr:g}"}
+    for variant in [v.strip() for v in args.variants.split(",")]:
+        memory_type, overrides = VARIANTS[variant]
+        settings = replace(
+            SETTINGS,
+            steps=args.steps,
+            threads=args.threads,
+            policy_overrides={**SETTINGS.policy_overrides, **row_overrides, **overrides},
+        ).with_memory_type(memory_type)
+        checkpoint = study.checkpoint(dataset, f"{key} {variant}", settings)
+        tag = checkpoint.parents[2].name.removeprefix("train_")
+        for name, shift in TOLD.items():
+            log = args.output / f"rollout_{tag}_shift_{shift}_outcomes.jsonl"
+            study.variant(
+                key,
+                variant,
+                name,
+                run=lambda c=checkpoint, log=log, shift=shift: roll_out(
+                    c, log, args.eval_episodes, EVAL_SEED, shift
+                ),
+            )
         study.variant(
-            key,
-            name,
-            run=lambda log=log, shift=shift: roll_out(checkpoint, log, args.eval_episodes, EVAL_SEED, shift),
+            effect_key,
+            variant,
+            run=lambda c=checkpoint: instruction_effect(c, args.effect_episodes, EVAL_SEED),
         )
-    effect = study.variant(
-        f"{key}, instruction effect",
-        "first call once actions act",
-        run=lambda: instruction_effect(checkpoint, args.effect_episodes, EVAL_SEED),
-    )
-    effect_lines = [
-        f"- {name}: {value:.2f}" for name, value in effect.items() if name not in ("episodes", "seed")
+    # every policy told so far, by VARIANTS' order (another process may have added one side by side)
+    rows = {v: study.results[key][v] for v in VARIANTS if v in study.results.get(key, {})}
+    effects = [
+        f"- {variant}: "
+        + "; ".join(
+            f"{name} {value:.2f}" for name, value in effect.items() if name not in ("episodes", "seed")
+        )
+        + f" ({effect['episodes']} episodes)"
+        for variant, effect in study.results.get(effect_key, {}).items()
     ]
     study.publish(
-        table(study.results[key])
-        + f"\n\nThe told mug at the first call once actions act ({effect['episodes']} episodes from {EVAL_SEED}):\n"
-        + "\n".join(effect_lines)
+        table(rows)
+        + f"\n\nThe told mug at the first call once actions act, a fresh bank (from seed {EVAL_SEED}):\n"
+        + "\n".join(effects)
     )
 
 
