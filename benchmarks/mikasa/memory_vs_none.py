@@ -70,6 +70,17 @@ CAMERAS = ("top", "wrist")
 VISION_LR_ROW = ", vision lr "  # the row name's suffix of --vision-lr
 
 
+def variant_settings(name: str, steps: int, threads: int | None, row_overrides: dict) -> TrainSettings:
+    """SETTINGS for the variant ``name`` of VARIANTS, with its row's policy overrides (camera, vision lr)."""
+    memory_type, overrides = VARIANTS[name]
+    return replace(
+        SETTINGS,
+        steps=steps,
+        threads=threads,
+        policy_overrides={**SETTINGS.policy_overrides, **row_overrides, **overrides},
+    ).with_memory_type(memory_type)
+
+
 def family(task: str) -> str:
     return task.split("-")[0]
 
@@ -134,13 +145,7 @@ def main() -> None:
             action_noise=args.action_noise,
         )
         for name in [v.strip() for v in args.variants.split(",")]:
-            memory_type, overrides = VARIANTS[name]
-            settings = replace(
-                SETTINGS,
-                steps=args.steps,
-                threads=args.threads,
-                policy_overrides={**SETTINGS.policy_overrides, **row_overrides, **overrides},
-            ).with_memory_type(memory_type)
+            settings = variant_settings(name, args.steps, args.threads, row_overrides)
 
             def run(task=task, key=key, name=name, settings=settings, dataset=dataset) -> dict:
                 checkpoint = study.checkpoint(dataset, f"{key} {name}", settings)

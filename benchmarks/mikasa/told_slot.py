@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from itertools import combinations
 from pathlib import Path
 
@@ -44,9 +44,9 @@ from benchmarks.mikasa.memory_vs_none import (
     CAMERAS,
     EVAL_SEED,
     RECORD_SEED,
-    SETTINGS,
     VARIANTS,
     row_key,
+    variant_settings,
 )
 from lerobot_policy_memoryvla.envs import MikasaEnv
 from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
@@ -206,13 +206,7 @@ def main() -> None:
     )
     row_overrides = {"image_key": f"{OBS_IMAGES}.{args.camera}", "vision_lr": f"{args.vision_lr:g}"}
     for variant in [v.strip() for v in args.variants.split(",")]:
-        memory_type, overrides = VARIANTS[variant]
-        settings = replace(
-            SETTINGS,
-            steps=args.steps,
-            threads=args.threads,
-            policy_overrides={**SETTINGS.policy_overrides, **row_overrides, **overrides},
-        ).with_memory_type(memory_type)
+        settings = variant_settings(variant, args.steps, args.threads, row_overrides)
         checkpoint = study.checkpoint(dataset, f"{key} {variant}", settings)
         tag = checkpoint.parents[2].name.removeprefix("train_")
         for name, shift in TOLD.items():
