@@ -156,23 +156,48 @@ def _threads(threads: int | None) -> dict[str, str]:
     return {} if threads is None else {"OMP_NUM_THREADS": str(threads)}
 
 
+def trained_steps(output: Path) -> int | None:
+    """The step of the last checkpoint of the lerobot-train run in ``output`` (None: it has none)."""
+    state = output / "checkpoints" / "last" / "training_state" / "training_step.json"
+    return json.loads(state.read_text())["step"] if state.exists() else None
+
+
 def train(dataset: Path, output: Path, settings: TrainSettings, clock: Clock) -> Path:
-    """lerobot-train on a local dataset; returns the final checkpoint directory."""
-    command = [
-        str(BIN / "lerobot-train"),
-        *settings.arguments(),
-        f"--dataset.repo_id=local/{dataset.name}",
-        f"--dataset.root={dataset}",
-        f"--output_dir={output}",
-    ]
+    """lerobot-train on a local dataset; returns the final checkpoint directory. A run in ``output`` whose
+    last checkpoint has fewer than ``settings.steps`` steps is resumed to them (``--resume``: its own
+    config, weights and optimizer state; the lr schedule of these presets is constant, so only the data
+    order differs from one run of all the steps); its output goes to ``<output>_to_<steps>.log``."""
+    done = trained_steps(output)
+    if done is not None and done >= settings.steps:
+        raise ValueError(
+            f"{output} is already trained for {done} steps, and steps={settings.steps} asks for no more: "
+            "train in another output directory"
+        )
+    last = output / "checkpoints" / "last" / "pretrained_model"
+    if done is None:
+        start = [
+            *settings.arguments(),
+            f"--dataset.repo_id=local/{dataset.name}",
+            f"--dataset.root={dataset}",
+            f"--output_dir={output}",
+        ]
+        log = output.parent / f"{output.name}.log"
+    else:
+        start = [
+            f"--config_path={last / 'train_config.json'}",
+            "--resume=true",
+            f"--output_dir={output}",
+            *[
+                arg
+                for arg in settings.arguments()
+                if arg.startswith(("--steps=", "--log_freq=", "--save_freq="))
+            ],
+        ]
+        log = output.parent / f"{output.name}_to_{settings.steps}.log"
     run_cli(
-        command,
-        output.parent / f"{output.name}.log",
-        clock,
-        r"step:\S+ .*?loss:\S+",
-        _threads(settings.threads),
+        [str(BIN / "lerobot-train"), *start], log, clock, r"step:\S+ .*?loss:\S+", _threads(settings.threads)
     )
-    return output / "checkpoints" / "last" / "pretrained_model"
+    return last
 
 
 def evaluate(
@@ -287,13 +312,17 @@ class Study:
         return path
 
     def checkpoint(self, dataset: Path, name: str, settings: TrainSettings) -> Path:
-        """The last checkpoint of lerobot-train on ``dataset`` with ``settings`` (trained unless there)."""
+        """The last checkpoint of lerobot-train on ``dataset`` with ``settings``: trained unless there,
+        resumed to ``settings.steps`` when there with fewer (more: an error, rather than a table that
+        names the wrong step count)."""
         run = self.output / f"train_{slug(name)}"
-        checkpoint = run / "checkpoints" / "last" / "pretrained_model"
-        if not checkpoint.exists():
-            self.clock.log(f"{name}: lerobot-train ({settings.steps} steps)")
-            train(dataset, run, settings, self.clock)
-        return checkpoint
+        done = trained_steps(run)
+        if done == settings.steps:
+            return run / "checkpoints" / "last" / "pretrained_model"
+        self.clock.log(
+            f"{name}: lerobot-train ({settings.steps} steps{'' if done is None else f', from {done}'})"
+        )
+        return train(dataset, run, settings, self.clock)
 
     def variant(self, *keys: str, run: Callable[[], dict]) -> dict:
         """``results[keys[0]][keys[1]]...``, computed by ``run()`` and saved unless already there."""

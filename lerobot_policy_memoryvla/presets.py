@@ -66,6 +66,12 @@ _TINY_LLAMA = {
     "initializer_range": 0.1,
 }
 
+# The byte-level tokenizer gives a token per character: the prompt template around the longest official
+# instruction of the paper's five Mikasa-Robo tasks (InterceptMedium-VLA-v0) comes to 135 tokens with BOS
+# and EOS, RememberColor's to 120. 144 keeps them whole (the cognitive token is read at EOS, and columns
+# after it are cropped, so a longer padding costs nothing).
+_BYTE_PROMPT_LENGTH = 144
+
 _TINY_VIT = {"img_size": 64, "patch_size": 16, "embed_dim": 32, "depth": 3, "num_heads": 2}  # 4x4 patch grid
 # 128 px in 16 px patches: an 8x8 grid. Mikasa-Robo's 4 cm cubes cover about 8x8 pixels of its 128 px
 # camera (with the shadow), a quarter of a patch; 8 px patches (the paper's 256 tokens) cost 3.5x the
@@ -123,7 +129,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "image_size": 64,
         "llm_name_or_path": None,
         "llm_config": _TINY_LLAMA,
-        "tokenizer_max_length": 112,
+        "tokenizer_max_length": _BYTE_PROMPT_LENGTH,
         "perceptual_dim": 32,
         "dit_hidden_size": 64,
         "dit_depth": 2,
@@ -142,7 +148,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "image_size": 128,
         "llm_name_or_path": None,
         "llm_config": _TINY_LLAMA,
-        "tokenizer_max_length": 112,
+        "tokenizer_max_length": _BYTE_PROMPT_LENGTH,
         "perceptual_dim": 64,
         "dit_hidden_size": 128,
         "dit_depth": 3,
@@ -150,3 +156,21 @@ PRESETS: dict[str, dict[str, Any]] = {
         "dtype": "float32",
     },
 }
+
+
+def resized_llama(llm_config: dict[str, Any], layers: int, width: int) -> dict[str, Any]:
+    """``llm_config`` (a random-init LLaMA of the ``cpu`` or ``tiny`` preset) with ``layers`` layers of
+    ``width``: heads of the same size (half as many key/value heads), an MLP twice the width, and the
+    init std scaled as 1/sqrt(width) (see _TINY_LLAMA's comment)."""
+    head_dim = llm_config["hidden_size"] // llm_config["num_attention_heads"]
+    if width % (2 * head_dim):
+        raise ValueError(f"width must be a multiple of twice the head size {head_dim}; got {width}")
+    return {
+        **llm_config,
+        "num_hidden_layers": layers,
+        "hidden_size": width,
+        "intermediate_size": 2 * width,
+        "num_attention_heads": width // head_dim,
+        "num_key_value_heads": width // head_dim // 2,
+        "initializer_range": llm_config["initializer_range"] * (llm_config["hidden_size"] / width) ** 0.5,
+    }

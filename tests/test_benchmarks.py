@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import types
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +59,32 @@ def test_a_recording_interrupted_part_way_is_recorded_again(tmp_path, monkeypatc
     assert calls == [3]
     study.dataset(env, 3, name="task")  # now complete: reused
     assert calls == [3]
+
+
+@pytest.mark.slow
+def test_a_checkpoint_with_fewer_steps_is_resumed_to_the_steps_asked_and_one_with_more_refused(tmp_path):
+    from lerobot_policy_memoryvla.envs import MemorySuiteEnv
+    from lerobot_policy_memoryvla.experiment import TrainSettings, trained_steps
+
+    study = Study(tmp_path / "work", tmp_path / "results", "x")
+    dataset = study.dataset(MemorySuiteEnv(task="ShellGame"), 2, name="data")
+    settings = TrainSettings(steps=2, batch_size=2)
+    first = study.checkpoint(dataset, "run", settings)
+    run_dir = first.parents[2]
+    assert trained_steps(run_dir) == 2
+    weights = (first / "model.safetensors").read_bytes()
+    assert study.checkpoint(dataset, "run", settings) == first  # the same steps: reused as it is
+    assert (first / "model.safetensors").read_bytes() == weights
+
+    longer = replace(settings, steps=4)
+    assert study.checkpoint(dataset, "run", longer) == first  # "last" now points at step 4
+    assert trained_steps(run_dir) == 4
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == ["000002", "000004", "last"]
+    assert json.loads((first / "train_config.json").read_text())["steps"] == 4
+    assert (first / "model.safetensors").read_bytes() != weights
+    assert (tmp_path / "work" / f"{run_dir.name}_to_4.log").exists()
+    with pytest.raises(ValueError, match="already trained for 4 steps"):
+        study.checkpoint(dataset, "run", settings)
 
 
 def test_the_cue_probe_scores_each_held_out_episode_and_splits_them_by_cue_length():
@@ -248,7 +275,7 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
     for variant in variants:
         assert set(results[key][variant]) == set(TOLD)
         for rollout in results[key][variant].values():
-            assert rollout["episodes"] == 1 and rollout["seed"] == 4242424242
+            assert rollout["episodes"] == 1 and rollout["seed"] == 4242424242 and rollout["train_steps"] == 2
             assert sum(rollout["outcomes"].values()) == pytest.approx(100.0)
     assert results["experts"][key]["tried"] == 2  # seeds 0 and 1 both recorded: checked against the env below
     runs = {
@@ -274,7 +301,7 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
         env.close()
     assert set(results[f"{key}, instruction effect"]) == set(variants)
     for effect in results[f"{key}, instruction effect"].values():
-        assert effect["episodes"] == 3 and effect["seed"] == 4242424242
+        assert effect["episodes"] == 3 and effect["seed"] == 4242424242 and effect["train_steps"] == 2
         for score in ("cognitive token names the told mug", "first call heads for the told mug"):
             assert 0 <= effect[score] <= 100
         assert (
@@ -296,5 +323,8 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
     finally:
         env.close()
     markdown = (results_dir / "told_slot.md").read_text()
-    assert "| no memory | told a wrong mug |" in markdown and "| memory | told the right mug |" in markdown
+    assert (
+        "| no memory | 2 | told a wrong mug |" in markdown
+        and "| memory | 2 | told the right mug |" in markdown
+    )
     assert "first call heads for the told mug" in markdown

@@ -39,6 +39,27 @@ def test_presets_fill_only_unset_fields(preset):
             assert getattr(config, name) == value
 
 
+def test_a_resized_llama_keeps_the_head_size_and_a_wide_llm_reaches_the_policy_through_the_cli():
+    import draccus
+
+    from benchmarks.mikasa.memory_vs_none import variant_settings
+    from lerobot_policy_memoryvla.presets import resized_llama
+
+    cpu = PRESETS["cpu"]["llm_config"]
+    assert resized_llama(cpu, 2, 64) == cpu  # its own size: unchanged, init std included
+    wide = resized_llama(cpu, 4, 128)
+    assert (wide["num_hidden_layers"], wide["num_attention_heads"], wide["num_key_value_heads"]) == (4, 8, 4)
+    assert wide["initializer_range"] == pytest.approx(cpu["initializer_range"] / 2**0.5)
+    with pytest.raises(ValueError, match="multiple of twice the head size 16; got 72"):
+        resized_llama(cpu, 2, 72)
+    # the benchmark variant passes it as --policy.llm_config; its floats must survive draccus' YAML
+    settings = variant_settings("memory + 4 heads + LLM 2 x 128", 10, None, {})
+    policy_args = [a.replace("--policy.", "--") for a in settings.arguments() if a.startswith("--policy.")]
+    config = draccus.parse(MemoryVLAConfig, args=[a for a in policy_args if not a.startswith("--type=")])
+    assert config.llm_config == resized_llama(cpu, 2, 128)
+    assert (config.cognitive_dim, config.memory_num_heads) == (128, 4)
+
+
 def test_saved_config_round_trips(tmp_path):
     config = make_config(memory_type="perceptual", memory_consolidation="fifo")
     config.save_pretrained(tmp_path)

@@ -34,7 +34,7 @@ from lerobot_policy_memoryvla.configuration_memoryvla import MemoryVLAConfig
 from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
 from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
 from lerobot_policy_memoryvla.modeling_memoryvla import MemoryVLAPolicy
-from lerobot_policy_memoryvla.presets import PRESETS
+from lerobot_policy_memoryvla.presets import PRESETS, resized_llama
 from lerobot_policy_memoryvla.processor_memoryvla import make_memoryvla_pre_post_processors
 
 TASK = "ShellGameTouch-VLA-v0"
@@ -45,17 +45,24 @@ BATCH = 16
 @dataclass(frozen=True)
 class Probe:
     """One training of the VLM on the cue frames: the camera, the ViTs' patch size, the lr of everything
-    but the vision backbones, and theirs (None: the lr)."""
+    but the vision backbones, theirs (None: the lr), and the LLM's layers and width (None: the preset's
+    2 x 64; ``resized_llama``)."""
 
     camera: str
     patch: int
     lr: float
     vision_lr: float | None = None
+    llm: tuple[int, int] | None = None
 
     @property
     def name(self) -> str:
         vision = "" if self.vision_lr is None else f" vision {self.vision_lr:g}"
-        return f"{self.camera} p{self.patch} lr {self.lr:g}{vision}"
+        llm = "" if self.llm is None else f" llm {self.llm[0]}x{self.llm[1]}"
+        return f"{self.camera} p{self.patch} lr {self.lr:g}{vision}{llm}"
+
+    def llm_config(self) -> dict:
+        preset = PRESETS["cpu"]["llm_config"]
+        return preset if self.llm is None else resized_llama(preset, *self.llm)
 
     def config(self) -> MemoryVLAConfig:
         vit = {**PRESETS["cpu"]["dino_kwargs"], "patch_size": self.patch}
@@ -67,17 +74,22 @@ class Probe:
             siglip_kwargs={**PRESETS["cpu"]["siglip_kwargs"], **vit},
             optimizer_lr=self.lr,
             vision_lr=self.vision_lr,
+            llm_config=self.llm_config(),
         )
 
 
 # The memory_vs_none rows' setting (lr 1e-3 everywhere), the same with the vision backbones at 1e-4, that
-# at the paper's token count (8 px patches: a 16 x 16 grid), and the hand camera's two settings.
+# at the paper's token count (8 px patches: a 16 x 16 grid), the hand camera's two settings, and the
+# second of them with a deeper, a wider and a deeper and wider LLM (does its EOS state then hold the cue?).
 PROBES = [
     Probe("top", 16, 1e-3),
     Probe("top", 16, 1e-3, 1e-4),
     Probe("top", 8, 1e-3, 1e-4),
     Probe("wrist", 16, 1e-3),
     Probe("wrist", 16, 1e-3, 1e-4),
+    Probe("wrist", 16, 1e-3, 1e-4, llm=(4, 64)),
+    Probe("wrist", 16, 1e-3, 1e-4, llm=(2, 128)),
+    Probe("wrist", 16, 1e-3, 1e-4, llm=(4, 128)),
 ]
 
 

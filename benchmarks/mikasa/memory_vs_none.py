@@ -10,7 +10,7 @@ benchmark's seeds (from 4242424242: the first 50 are the official protocol's 50)
 chance, the expert's rate, the paper's MemoryVLA and pi0 numbers, and the failure breakdown (the right
 target reached first but not held / a wrong target reached first / none reached). Writes
 results/<name>.{json,md,png}. Resumable: a dataset, checkpoint or evaluation already in ``--output`` is
-reused, so two processes (``--variants memory`` and ``--variants "no memory"``, ``--threads 1``) can train
+reused (a checkpoint trained for fewer than ``--steps`` is trained on to them), so two processes (``--variants memory`` and ``--variants "no memory"``, ``--threads 1``) can train
 side by side before a last run with both writes the table. ``--vision-lr`` trains the vision backbones at
 their own lr (``--policy.vision_lr``) on the same demonstrations, in rows of their own.
 
@@ -27,12 +27,14 @@ from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
+import yaml
 from lerobot.utils.constants import OBS_IMAGES
 
 from benchmarks.harness import study_parser
 from lerobot_policy_memoryvla.envs import MikasaEnv
 from lerobot_policy_memoryvla.envs.mikasa.env_config import OUTCOMES
 from lerobot_policy_memoryvla.experiment import Clock, Study, TrainSettings, bar_plot, evaluate, pooled
+from lerobot_policy_memoryvla.presets import PRESETS, resized_llama
 
 EVAL_SEED = 4242424242  # the evaluation seed of the Mikasa-Robo benchmark's protocol
 FAR_SEED = 7_000_000  # seeds far from the benchmark's and the demonstrations'
@@ -45,15 +47,21 @@ PAPER = {
     "RememberColor5": (30, 22),
     "RememberColor9": (20, 15),
 }
-# name -> (memory_type, policy overrides). The last three are not the authors' training: entry gradients
-# (memory_entry_gradient), a 4-head retrieval (the authors' block has one head) and retrieval queries and
-# keys placed by token (memory_token_positions).
+# The cpu preset's LLM twice as wide (2 x 128): its EOS state learns the ball's slot on the cue frame
+# (cue_learnability: 86% at step 600), which the preset's 2 x 64 does not (34% at step 800).
+WIDE_LLM = yaml.safe_dump(
+    resized_llama(PRESETS["cpu"]["llm_config"], 2, 128), default_flow_style=True, width=1 << 20
+)
+# name -> (memory_type, policy overrides). The others after the first two are not the authors' training:
+# entry gradients (memory_entry_gradient), a 4-head retrieval (the authors' block has one head), retrieval
+# queries and keys placed by token (memory_token_positions), and a wider LLM (llm_config).
 VARIANTS = {
     "memory": ("both", {}),
     "no memory": ("none", {}),
     "memory + entry gradient": ("both", {"memory_entry_gradient": "true"}),
     "memory + 4 heads": ("both", {"memory_num_heads": "4"}),
     "memory + token positions": ("both", {"memory_token_positions": "true"}),
+    "memory + 4 heads + LLM 2 x 128": ("both", {"memory_num_heads": "4", "llm_config": WIDE_LLM.strip()}),
 }
 # The cpu preset at the memory demo's settings: a call every 4 steps, chunks of 8, windows of 3 frames 4
 # steps apart and a burn-in of 3 more (24 steps back: the cue from any step of a 30-step episode), lr 1e-3,
@@ -171,8 +179,7 @@ def main() -> None:
                         args.threads,
                         wrist,
                     )
-                # a reused checkpoint may come from a run with other --steps: read what it was trained for
-                row["train_steps"] = json.loads((checkpoint / "train_config.json").read_text())["steps"]
+                row["train_steps"] = settings.steps  # Study.checkpoint trains or resumes to exactly these
                 return row
 
             study.variant(key, name, run=run)

@@ -21,7 +21,7 @@ do the first call's actions head for it?
 
 Needs ``make mikasa``. Not part of CI: about 25 min of recording, 45-60 of training (one thread) and about
 10 per 100 evaluation episodes on a 2-core CPU. A dataset, checkpoint or rollout already in ``--output`` is
-reused.
+reused; a checkpoint trained for fewer than ``--steps`` is trained on to them (``lerobot-train --resume``).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ from lerobot_policy_memoryvla.envs import MikasaEnv
 from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
 from lerobot_policy_memoryvla.envs.mikasa.env_config import OUTCOMES
 from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
-from lerobot_policy_memoryvla.experiment import Study, interval_cell, wilson_interval
+from lerobot_policy_memoryvla.experiment import Study, interval_cell, slug, wilson_interval
 
 TASK = "ShellGameTouch-VLA-v0"
 # ShellGameTouch's mugs by its own names (mug_left, mug_center, mug_right), indexed by cup_with_ball_number
@@ -169,15 +169,15 @@ def instruction_effect(checkpoint: Path, episodes: int, first_seed: int) -> dict
 
 def table(rows: dict) -> str:
     lines = [
-        "| policy | rollout | success (95% interval) | episodes | right target, not held | wrong target "
-        "| none reached |",
-        "|---|---|---|---|---|---|---|",
+        "| policy | training steps | rollout | success (95% interval) | episodes | right target, not held "
+        "| wrong target | none reached |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for variant, rollouts in rows.items():
         for name, r in rollouts.items():
             o = r["outcomes"]
             lines.append(
-                f"| {variant} | {name} | {interval_cell(r)} | {r['episodes']} | "
+                f"| {variant} | {r['train_steps']:,} | {name} | {interval_cell(r)} | {r['episodes']} | "
                 f"{o['right target not held']:.1f}% | {o['wrong target']:.1f}% | {o['none reached']:.1f}% |"
             )
     return "\n".join(lines)
@@ -207,31 +207,42 @@ def main() -> None:
     row_overrides = {"image_key": f"{OBS_IMAGES}.{args.camera}", "vision_lr": f"{args.vision_lr:g}"}
     for variant in [v.strip() for v in args.variants.split(",")]:
         settings = variant_settings(variant, args.steps, args.threads, row_overrides)
-        checkpoint = study.checkpoint(dataset, f"{key} {variant}", settings)
-        tag = checkpoint.parents[2].name.removeprefix("train_")
+
+        # trained (or resumed) only for a result not yet there, as memory_vs_none does; each result
+        # keeps the steps of the checkpoint it measured
+        def checkpoint(name=f"{key} {variant}", settings=settings) -> Path:
+            return study.checkpoint(dataset, name, settings)
+
+        tag = slug(f"{key} {variant}")
         for name, shift in TOLD.items():
             log = args.output / f"rollout_{tag}_shift_{shift}_outcomes.jsonl"
             study.variant(
                 key,
                 variant,
                 name,
-                run=lambda c=checkpoint, log=log, shift=shift: roll_out(
-                    c, log, args.eval_episodes, EVAL_SEED, shift
-                ),
+                run=lambda c=checkpoint, log=log, shift=shift, steps=settings.steps: {
+                    **roll_out(c(), log, args.eval_episodes, EVAL_SEED, shift),
+                    "train_steps": steps,
+                },
             )
         study.variant(
             effect_key,
             variant,
-            run=lambda c=checkpoint: instruction_effect(c, args.effect_episodes, EVAL_SEED),
+            run=lambda c=checkpoint, steps=settings.steps: {
+                **instruction_effect(c(), args.effect_episodes, EVAL_SEED),
+                "train_steps": steps,
+            },
         )
     # every policy told so far, by VARIANTS' order (another process may have added one side by side)
     rows = {v: study.results[key][v] for v in VARIANTS if v in study.results.get(key, {})}
     effects = [
         f"- {variant}: "
         + "; ".join(
-            f"{name} {value:.2f}" for name, value in effect.items() if name not in ("episodes", "seed")
+            f"{name} {value:.2f}"
+            for name, value in effect.items()
+            if name not in ("episodes", "seed", "train_steps")
         )
-        + f" ({effect['episodes']} episodes)"
+        + f" ({effect['episodes']} episodes, {effect['train_steps']:,} training steps)"
         for variant, effect in study.results.get(effect_key, {}).items()
     ]
     study.publish(
