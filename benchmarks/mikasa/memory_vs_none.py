@@ -10,8 +10,9 @@ benchmark's seeds (from 4242424242: the first 50 are the official protocol's 50)
 chance, the expert's rate, the paper's MemoryVLA and pi0 numbers, and the failure breakdown (the right
 target reached first but not held / a wrong target reached first / none reached). Writes
 results/<name>.{json,md,png}. Resumable: a dataset, checkpoint or evaluation already in ``--output`` is
-reused (a checkpoint trained for fewer than ``--steps`` is trained on to them), so two processes (``--variants memory`` and ``--variants "no memory"``, ``--threads 1``) can train
-side by side before a last run with both writes the table. ``--vision-lr`` trains the vision backbones at
+reused (a checkpoint trained for fewer than ``--steps`` is trained on to them), so two processes
+(``--variants memory`` and ``--variants "no memory"``, ``--threads 1``) can train side by side before a
+last run with both writes the table. ``--vision-lr`` trains the vision backbones at
 their own lr (``--policy.vision_lr``) on the same demonstrations, in rows of their own.
 
     python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--camera wrist]
@@ -48,7 +49,7 @@ PAPER = {
     "RememberColor9": (20, 15),
 }
 # The cpu preset's LLM twice as wide (2 x 128): its EOS state learns the ball's slot on the cue frame
-# (cue_learnability: 86% at step 600), which the preset's 2 x 64 does not (34% at step 800).
+# (cue_learnability: 87% at step 600), which the preset's 2 x 64 does not (34% at step 800).
 WIDE_LLM = yaml.safe_dump(
     resized_llama(PRESETS["cpu"]["llm_config"], 2, 128), default_flow_style=True, width=1 << 20
 )

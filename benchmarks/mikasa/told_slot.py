@@ -21,7 +21,8 @@ do the first call's actions head for it?
 
 Needs ``make mikasa``. Not part of CI: about 25 min of recording, 45-60 of training (one thread) and about
 10 per 100 evaluation episodes on a 2-core CPU. A dataset, checkpoint or rollout already in ``--output`` is
-reused; a checkpoint trained for fewer than ``--steps`` is trained on to them (``lerobot-train --resume``).
+reused; for a result not yet there, a checkpoint trained for fewer than ``--steps`` is trained on to them
+(``lerobot-train --resume``). Each result keeps the steps it was measured at.
 """
 
 from __future__ import annotations
