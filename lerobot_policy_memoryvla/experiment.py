@@ -118,14 +118,21 @@ class TrainSettings:
             "optimizer_lr": self.lr,
             **self.policy_overrides,
         }
-        return [f"--policy.{k}={v}" for k, v in policy.items()] + [
-            f"--steps={self.steps}",
+        return [
+            *[f"--policy.{k}={v}" for k, v in policy.items()],
             f"--batch_size={self.batch_size}",
             f"--num_workers={self.num_workers}",
             f"--seed={self.seed}",
+            "--wandb.enable=false",
+            *self.length_arguments(),
+        ]
+
+    def length_arguments(self) -> list[str]:
+        """How long the run is, and its logging and checkpoint cadence: all a resumed run is given."""
+        return [
+            f"--steps={self.steps}",
             f"--log_freq={max(1, self.steps // 10)}",
             f"--save_freq={self.steps}",
-            "--wandb.enable=false",
         ]
 
 
@@ -187,11 +194,7 @@ def train(dataset: Path, output: Path, settings: TrainSettings, clock: Clock) ->
             f"--config_path={last / 'train_config.json'}",
             "--resume=true",
             f"--output_dir={output}",
-            *[
-                arg
-                for arg in settings.arguments()
-                if arg.startswith(("--steps=", "--log_freq=", "--save_freq="))
-            ],
+            *settings.length_arguments(),
         ]
         log = output.parent / f"{output.name}_to_{settings.steps}.log"
     run_cli(

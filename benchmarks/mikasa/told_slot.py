@@ -208,13 +208,14 @@ def main() -> None:
     row_overrides = {"image_key": f"{OBS_IMAGES}.{args.camera}", "vision_lr": f"{args.vision_lr:g}"}
     for variant in [v.strip() for v in args.variants.split(",")]:
         settings = variant_settings(variant, args.steps, args.threads, row_overrides)
+        run_name = f"{key} {variant}"
 
         # trained (or resumed) only for a result not yet there, as memory_vs_none does; each result
         # keeps the steps of the checkpoint it measured
-        def checkpoint(name=f"{key} {variant}", settings=settings) -> Path:
+        def checkpoint(name=run_name, settings=settings) -> Path:
             return study.checkpoint(dataset, name, settings)
 
-        tag = slug(f"{key} {variant}")
+        tag = slug(run_name)
         for name, shift in TOLD.items():
             log = args.output / f"rollout_{tag}_shift_{shift}_outcomes.jsonl"
             study.variant(
