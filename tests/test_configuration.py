@@ -52,12 +52,25 @@ def test_a_resized_llama_keeps_the_head_size_and_a_wide_llm_reaches_the_policy_t
     assert wide["initializer_range"] == pytest.approx(cpu["initializer_range"] / 2**0.5)
     with pytest.raises(ValueError, match="multiple of twice the head size 16; got 72"):
         resized_llama(cpu, 2, 72)
-    # the benchmark variant passes it as --policy.llm_config; its floats must survive draccus' YAML
-    settings = variant_settings("memory + 4 heads + LLM 2 x 128", 10, None, {})
-    policy_args = [a.replace("--policy.", "--") for a in settings.arguments() if a.startswith("--policy.")]
-    config = draccus.parse(MemoryVLAConfig, args=[a for a in policy_args if not a.startswith("--type=")])
-    assert config.llm_config == resized_llama(cpu, 2, 128)
-    assert (config.cognitive_dim, config.memory_num_heads) == (128, 4)
+    # the benchmark variants pass it as --policy.llm_config; its floats must survive draccus' YAML
+    for variant, memory_type, heads, entry_gradient in (
+        ("memory + 4 heads + LLM 2 x 128", "both", 4, False),
+        ("no memory + LLM 2 x 128", "none", 1, False),
+        ("memory + 4 heads + entry gradient + LLM 2 x 128", "both", 4, True),
+    ):
+        settings = variant_settings(variant, 10, None, {})
+        policy_args = [
+            a.replace("--policy.", "--") for a in settings.arguments() if a.startswith("--policy.")
+        ]
+        config = draccus.parse(MemoryVLAConfig, args=[a for a in policy_args if not a.startswith("--type=")])
+        assert config.llm_config == resized_llama(cpu, 2, 128), variant
+        read = (
+            config.cognitive_dim,
+            config.memory_type,
+            config.memory_num_heads,
+            config.memory_entry_gradient,
+        )
+        assert read == (128, memory_type, heads, entry_gradient), variant
 
 
 def test_saved_config_round_trips(tmp_path):

@@ -55,7 +55,8 @@ WIDE_LLM = yaml.safe_dump(
 )
 # name -> (memory_type, policy overrides). The others after the first two are not the authors' training:
 # entry gradients (memory_entry_gradient), a 4-head retrieval (the authors' block has one head), retrieval
-# queries and keys placed by token (memory_token_positions), and a wider LLM (llm_config).
+# queries and keys placed by token (memory_token_positions), and a wider LLM (llm_config), with its
+# no-memory twin and with entry gradients.
 VARIANTS = {
     "memory": ("both", {}),
     "no memory": ("none", {}),
@@ -63,6 +64,11 @@ VARIANTS = {
     "memory + 4 heads": ("both", {"memory_num_heads": "4"}),
     "memory + token positions": ("both", {"memory_token_positions": "true"}),
     "memory + 4 heads + LLM 2 x 128": ("both", {"memory_num_heads": "4", "llm_config": WIDE_LLM.strip()}),
+    "no memory + LLM 2 x 128": ("none", {"llm_config": WIDE_LLM.strip()}),
+    "memory + 4 heads + entry gradient + LLM 2 x 128": (
+        "both",
+        {"memory_num_heads": "4", "memory_entry_gradient": "true", "llm_config": WIDE_LLM.strip()},
+    ),
 }
 # The cpu preset at the memory demo's settings: a call every 4 steps, chunks of 8, windows of 3 frames 4
 # steps apart and a burn-in of 3 more (24 steps back: the cue from any step of a 30-step episode), lr 1e-3,
