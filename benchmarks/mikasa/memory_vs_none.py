@@ -49,10 +49,11 @@ PAPER = {
     "RememberColor9": (20, 15),
 }
 # The cpu preset's LLM twice as wide (2 x 128): its EOS state learns the ball's slot on the cue frame
-# (cue_learnability: 87% at step 600), which the preset's 2 x 64 does not (34% at step 800).
+# (cue_learnability: 87% at step 600), which the preset's 2 x 64 does not (34% at step 800). One line of
+# flow YAML, the form --policy.llm_config takes.
 WIDE_LLM = yaml.safe_dump(
     resized_llama(PRESETS["cpu"]["llm_config"], 2, 128), default_flow_style=True, width=1 << 20
-)
+).strip()
 # name -> (memory_type, policy overrides). The others after the first two are not the authors' training:
 # entry gradients (memory_entry_gradient), a 4-head retrieval (the authors' block has one head), retrieval
 # queries and keys placed by token (memory_token_positions), and a wider LLM (llm_config), with its
@@ -63,11 +64,11 @@ VARIANTS = {
     "memory + entry gradient": ("both", {"memory_entry_gradient": "true"}),
     "memory + 4 heads": ("both", {"memory_num_heads": "4"}),
     "memory + token positions": ("both", {"memory_token_positions": "true"}),
-    "memory + 4 heads + LLM 2 x 128": ("both", {"memory_num_heads": "4", "llm_config": WIDE_LLM.strip()}),
-    "no memory + LLM 2 x 128": ("none", {"llm_config": WIDE_LLM.strip()}),
+    "memory + 4 heads + LLM 2 x 128": ("both", {"memory_num_heads": "4", "llm_config": WIDE_LLM}),
+    "no memory + LLM 2 x 128": ("none", {"llm_config": WIDE_LLM}),
     "memory + 4 heads + entry gradient + LLM 2 x 128": (
         "both",
-        {"memory_num_heads": "4", "memory_entry_gradient": "true", "llm_config": WIDE_LLM.strip()},
+        {"memory_num_heads": "4", "memory_entry_gradient": "true", "llm_config": WIDE_LLM},
     ),
 }
 # The cpu preset at the memory demo's settings: a call every 4 steps, chunks of 8, windows of 3 frames 4
