@@ -252,12 +252,13 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from benchmarks.harness import load_checkpoint, policy_batch
-    from benchmarks.mikasa.told_slot import PAIRS, SLOTS, TASK, TOLD, ToldTheSlot, first_call_move, told
+    from benchmarks.mikasa.told_slot import FAR, PAIRS, SLOTS, TASK, TOLD, ToldTheSlot, first_call_move, told
     from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
     from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
 
     work, results_dir = tmp_path / "work", tmp_path / "results"
     args = ["--episodes", "2", "--steps", "2", "--eval-episodes", "1", "--effect-episodes", "3"]
+    args += ["--far-seed-episodes", "1"]
     variants = ("no memory", "memory")
     benchmark(
         "mikasa.told_slot",
@@ -273,9 +274,10 @@ def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its
     key = "ShellGameTouch-VLA-v0, wrist camera, vision lr 0.0001, told the slot"
     assert set(results[key]) == set(variants)
     for variant in variants:
-        assert set(results[key][variant]) == set(TOLD)
-        for rollout in results[key][variant].values():
-            assert rollout["episodes"] == 1 and rollout["seed"] == 4242424242 and rollout["train_steps"] == 2
+        assert set(results[key][variant]) == {*TOLD, FAR}
+        for name, rollout in results[key][variant].items():
+            assert rollout["seed"] == (7_000_000 if name == FAR else 4242424242)  # far: memory_vs_none's
+            assert rollout["episodes"] == 1 and rollout["train_steps"] == 2
             assert sum(rollout["outcomes"].values()) == pytest.approx(100.0)
     assert results["experts"][key]["tried"] == 2  # seeds 0 and 1 both recorded: checked against the env below
     runs = {

@@ -12,12 +12,13 @@ memory of the cue could give this preset, camera, data and budget, and the break
 choice or the reaching fails. A variant with memory, told the same, measures what the memory machinery
 itself costs or adds (its bank holds nothing that the words do not say). Each checkpoint is then rolled out
 told a wrong mug (the next one along): a policy that goes where it is told moves its successes to "wrong
-target". Last, at the first call once actions act, each episode's frame is given with each of the three
+target"; and told the right mug again on ``memory_vs_none``'s far seeds (a second seed set for the bound).
+Last, at the first call once actions act, each episode's frame is given with each of the three
 answers (``instruction_effect``, with a fresh bank): does the VLM's cognitive token name the told mug, and
 do the first call's actions head for it?
 
     python -m benchmarks.mikasa.told_slot [--variants "no memory,memory"] [--camera wrist] [--vision-lr 1e-4]
-        [--steps 3000] [--eval-episodes 100] [--output outputs/mikasa_told]
+        [--steps 3000] [--eval-episodes 100] [--far-seed-episodes 50] [--output outputs/mikasa_told]
 
 Needs ``make mikasa``. Not part of CI: about 25 min of recording, 45-60 of training (one thread) and about
 10 per 100 evaluation episodes on a 2-core CPU. A dataset, checkpoint or rollout already in ``--output`` is
@@ -44,6 +45,7 @@ from benchmarks.mikasa.memory_vs_none import (
     ACTION_NOISE,
     CAMERAS,
     EVAL_SEED,
+    FAR_SEED,
     RECORD_SEED,
     VARIANTS,
     row_key,
@@ -61,6 +63,7 @@ SLOTS = ("left", "middle", "right")
 PAIRS = tuple(combinations(range(len(SLOTS)), 2))  # every two answers, for how far apart they lie
 # the rollouts: the instruction names the mug `shift` places along from the one that hides the ball
 TOLD = {"told the right mug": 0, "told a wrong mug": 1}
+FAR = "told the right mug, far seeds"  # the right mug's rollout from memory_vs_none's far seeds
 
 
 def told(slot: int) -> str:
@@ -194,6 +197,12 @@ def main() -> None:
     )
     parser.add_argument("--name", default="told_slot", help="results/<name>.{json,md}")
     parser.add_argument("--effect-episodes", type=int, default=60, help="episodes of instruction_effect")
+    parser.add_argument(
+        "--far-seed-episodes",
+        type=int,
+        default=50,
+        help=f"also roll out told the right mug from seed {FAR_SEED:,}; 0 = skip",
+    )
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
     key = f"{row_key(TASK, args.camera, args.vision_lr)}, told the slot"
@@ -216,17 +225,19 @@ def main() -> None:
             return study.checkpoint(dataset, name, settings)
 
         tag = slug(run_name)
-        for name, shift in TOLD.items():
-            log = args.output / f"rollout_{tag}_shift_{shift}_outcomes.jsonl"
-            study.variant(
-                key,
-                variant,
-                name,
-                run=lambda c=checkpoint, log=log, shift=shift, steps=settings.steps: {
-                    **roll_out(c(), log, args.eval_episodes, EVAL_SEED, shift),
-                    "train_steps": steps,
-                },
-            )
+        # name -> roll_out's (episodes, first seed, shift), and its outcome log's name
+        rollouts = {
+            name: ((args.eval_episodes, EVAL_SEED, shift), f"shift_{shift}") for name, shift in TOLD.items()
+        }
+        if args.far_seed_episodes:
+            rollouts[FAR] = ((args.far_seed_episodes, FAR_SEED, TOLD["told the right mug"]), "shift_0_far")
+        for name, (arguments, log_name) in rollouts.items():
+            log = args.output / f"rollout_{tag}_{log_name}_outcomes.jsonl"
+
+            def rolled_out(c=checkpoint, log=log, arguments=arguments, steps=settings.steps) -> dict:
+                return {**roll_out(c(), log, *arguments), "train_steps": steps}
+
+            study.variant(key, variant, name, run=rolled_out)
         study.variant(
             effect_key,
             variant,
