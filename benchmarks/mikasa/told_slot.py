@@ -230,7 +230,8 @@ def main() -> None:
             name: ((args.eval_episodes, EVAL_SEED, shift), f"shift_{shift}") for name, shift in TOLD.items()
         }
         if args.far_seed_episodes:
-            rollouts[FAR] = ((args.far_seed_episodes, FAR_SEED, TOLD["told the right mug"]), "shift_0_far")
+            right = TOLD["told the right mug"]
+            rollouts[FAR] = ((args.far_seed_episodes, FAR_SEED, right), f"shift_{right}_far")
         for name, (arguments, log_name) in rollouts.items():
             log = args.output / f"rollout_{tag}_{log_name}_outcomes.jsonl"
 
