@@ -169,11 +169,14 @@ def trained_steps(output: Path) -> int | None:
     return json.loads(state.read_text())["step"] if state.exists() else None
 
 
-def train(dataset: Path, output: Path, settings: TrainSettings, clock: Clock) -> Path:
+def train(
+    dataset: Path, output: Path, settings: TrainSettings, clock: Clock, cli: list[str] | None = None
+) -> Path:
     """lerobot-train on a local dataset; returns the final checkpoint directory. A run in ``output`` whose
     last checkpoint has fewer than ``settings.steps`` steps is resumed to them (``--resume``: its own
     config, weights and optimizer state; the lr schedule of these presets is constant, so only the data
-    order differs from one run of all the steps); its output goes to ``<output>_to_<steps>.log``."""
+    order differs from one run of all the steps); its output goes to ``<output>_to_<steps>.log``. ``cli``:
+    the command to run instead of lerobot-train (one that registers another policy type, then runs it)."""
     done = trained_steps(output)
     if done is not None and done >= settings.steps:
         raise ValueError(
@@ -197,9 +200,8 @@ def train(dataset: Path, output: Path, settings: TrainSettings, clock: Clock) ->
             *settings.length_arguments(),
         ]
         log = output.parent / f"{output.name}_to_{settings.steps}.log"
-    run_cli(
-        [str(BIN / "lerobot-train"), *start], log, clock, r"step:\S+ .*?loss:\S+", _threads(settings.threads)
-    )
+    command = cli or [str(BIN / "lerobot-train")]
+    run_cli([*command, *start], log, clock, r"step:\S+ .*?loss:\S+", _threads(settings.threads))
     return last
 
 
@@ -314,10 +316,12 @@ class Study:
             self.save()
         return path
 
-    def checkpoint(self, dataset: Path, name: str, settings: TrainSettings) -> Path:
-        """The last checkpoint of lerobot-train on ``dataset`` with ``settings``: trained unless there,
-        resumed to ``settings.steps`` when there with fewer (more: an error, rather than a table that
-        names the wrong step count)."""
+    def checkpoint(
+        self, dataset: Path, name: str, settings: TrainSettings, cli: list[str] | None = None
+    ) -> Path:
+        """The last checkpoint of lerobot-train (or ``train``'s ``cli``) on ``dataset`` with ``settings``:
+        trained unless there, resumed to ``settings.steps`` when there with fewer (more: an error, rather
+        than a table that names the wrong step count)."""
         run = self.output / f"train_{slug(name)}"
         done = trained_steps(run)
         if done == settings.steps:
@@ -325,7 +329,7 @@ class Study:
         self.clock.log(
             f"{name}: lerobot-train ({settings.steps} steps{'' if done is None else f', from {done}'})"
         )
-        return train(dataset, run, settings, self.clock)
+        return train(dataset, run, settings, self.clock, cli)
 
     def variant(self, *keys: str, run: Callable[[], dict]) -> dict:
         """``results[keys[0]][keys[1]]...``, computed by ``run()`` and saved unless already there."""

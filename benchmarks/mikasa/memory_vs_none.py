@@ -166,27 +166,15 @@ def main() -> None:
             def run(task=task, key=key, name=name, settings=settings, dataset=dataset) -> dict:
                 checkpoint = study.checkpoint(dataset, f"{key} {name}", settings)
                 tag = checkpoint.parents[2].name.removeprefix("train_")
-                row = evaluate_outcomes(
+                row = evaluate_seed_sets(
                     checkpoint,
                     task,
                     args.output / f"eval_{tag}",
-                    args.eval_episodes,
-                    EVAL_SEED,
+                    (args.eval_episodes, args.far_seed_episodes),
                     study.clock,
                     args.threads,
                     wrist,
                 )
-                if args.far_seed_episodes:
-                    row["far seeds"] = evaluate_outcomes(
-                        checkpoint,
-                        task,
-                        args.output / f"eval_{tag}_far",
-                        args.far_seed_episodes,
-                        FAR_SEED,
-                        study.clock,
-                        args.threads,
-                        wrist,
-                    )
                 row["train_steps"] = settings.steps  # Study.checkpoint trains or resumes to exactly these
                 return row
 
@@ -197,6 +185,26 @@ def main() -> None:
     study.publish(
         table(tasks, experts), lambda path: bar_plot(groups, {task: chance(task) for task in tasks}, path)
     )
+
+
+def evaluate_seed_sets(
+    checkpoint: Path,
+    task: str,
+    output: Path,
+    episodes: tuple[int, int],
+    clock: Clock,
+    threads: int | None,
+    wrist_camera: bool = False,
+) -> dict:
+    """``evaluate_outcomes`` on ``episodes[0]`` episodes from the benchmark's seed into ``output`` and, unless
+    ``episodes[1]`` is 0, on that many from the far seeds into ``<output>_far`` (the row's "far seeds")."""
+    row = evaluate_outcomes(checkpoint, task, output, episodes[0], EVAL_SEED, clock, threads, wrist_camera)
+    if episodes[1]:
+        far = output.with_name(f"{output.name}_far")
+        row["far seeds"] = evaluate_outcomes(
+            checkpoint, task, far, episodes[1], FAR_SEED, clock, threads, wrist_camera
+        )
+    return row
 
 
 def evaluate_outcomes(
@@ -250,7 +258,8 @@ def percent(value: float | None) -> str:
     return "-" if value is None else f"{value:.1f}%"
 
 
-def table(results: dict, experts: dict) -> str:
+def table(results: dict, experts: dict, names=VARIANTS) -> str:
+    """The markdown table of ``results`` (task -> variant -> row), the variants ``names`` in their order."""
     lines = [
         "| task | variant | success (95% interval) | episodes (official 50 first) | training steps "
         "| right target, not held | wrong target | none reached | far seeds: success | chance | expert "
@@ -258,7 +267,7 @@ def table(results: dict, experts: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, row in results.items():
-        for name in VARIANTS:
+        for name in names:
             if name not in row:
                 continue
             r, o = row[name], row[name]["outcomes"]
