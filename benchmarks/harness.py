@@ -66,11 +66,14 @@ def policy(preset: str = "tiny", device: str = "cpu", seed: int = 0, **overrides
     return built.to(device).eval()
 
 
-def load_checkpoint(path: Path) -> tuple[MemoryVLAPolicy, object, object]:
-    """A saved policy in eval mode with its saved pre- and postprocessor, as lerobot-eval loads them."""
+def load_checkpoint(
+    path: Path, policy_class: type[MemoryVLAPolicy] = MemoryVLAPolicy
+) -> tuple[MemoryVLAPolicy, object, object]:
+    """A saved policy (of ``policy_class``) in eval mode with its saved pre- and postprocessor, as
+    lerobot-eval loads them."""
     from lerobot.policies.factory import make_pre_post_processors
 
-    loaded = MemoryVLAPolicy.from_pretrained(path).eval()
+    loaded = policy_class.from_pretrained(path).eval()
     pre, post = make_pre_post_processors(loaded.config, pretrained_path=str(path))
     return loaded, pre, post
 

@@ -36,10 +36,9 @@ from pathlib import Path
 
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import OBS_IMAGES, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
-from benchmarks.harness import policy_batch, study_parser
+from benchmarks.harness import load_checkpoint, policy_batch, study_parser
 from benchmarks.mikasa.memory_vs_none import (
     ACTION_NOISE,
     FAR_SEED,
@@ -102,8 +101,7 @@ def episode_labels(dataset: Path, first_seed: int = RECORD_SEED) -> dict[str, li
 def held_out_accuracy(checkpoint: Path, episodes: int, first_seed: int = HELD_OUT_SEED) -> dict[str, float]:
     """The trained heads' accuracy (stream -> %) on the first frame, which shows the cue, of ``episodes``
     episodes from ``first_seed``, none of them demonstrated: what the target taught beyond the recording."""
-    policy = MemoryVLACueTargetPolicy.from_pretrained(checkpoint).eval()
-    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    policy, pre, _ = load_checkpoint(checkpoint, MemoryVLACueTargetPolicy)
     env = make_mikasa_env(TASK, wrist_camera=True)
     hits = dict.fromkeys(CUE_STREAMS, 0)
     for seed in range(first_seed, first_seed + episodes):
@@ -115,8 +113,10 @@ def held_out_accuracy(checkpoint: Path, episodes: int, first_seed: int = HELD_OU
                 batch[OBS_LANGUAGE_TOKENS],
                 batch[OBS_LANGUAGE_ATTENTION_MASK],
             )  # [1, N_p, d_p], [1, 1, d_c]
-            for stream, logits in policy.cue_logits(p, c).items():
-                hits[stream] += int(logits.argmax(1).item() == touch_scene(env.env).right)
+            logits = policy.cue_logits(p, c)  # stream -> [1, N_CANDIDATES]
+        right = touch_scene(env.env).right
+        for stream, x in logits.items():
+            hits[stream] += int(x.argmax(1).item() == right)
     env.close()
     return {stream: 100 * n / episodes for stream, n in hits.items()}
 
