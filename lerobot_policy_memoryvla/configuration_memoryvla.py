@@ -127,6 +127,11 @@ class MemoryVLAConfig(PreTrainedConfig):
             (no backward): `python benchmarks/train_step.py` measures the step cost. Needs a memory.
         memory_burn_in_stride: frames between two burn-in entries; None = `memory_stride`. A coarser stride
             reaches further back for the same cost.
+        memory_keep_first_frame: when a sample's frames reach back past its episode's start but miss the
+            episode's first frame (a sample at a frame that is not a multiple of the stride), keep that first
+            frame (which LeRobot loads into the padded slots) as one entry at timestep 0, as every inference
+            bank holds it from the episode's first call. False: the padded slots are dropped and such a
+            bank starts at the sample's earliest real frame. Needs a memory. Not in the paper.
         loss_frames: "all" supervises the action chunk of every frame of the window (the authors' group
             loader); "last" only the current frame.
         loss_weighting: how the supervised frames of a window are weighted so that the objective does not
@@ -237,6 +242,7 @@ class MemoryVLAConfig(PreTrainedConfig):
     memory_stride: int | None = None
     memory_burn_in: int | None = None
     memory_burn_in_stride: int | None = None
+    memory_keep_first_frame: bool = False
     loss_frames: str = "all"
     loss_weighting: str = "frames"
     augment_images: bool = True
@@ -346,6 +352,11 @@ class MemoryVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"`memory_burn_in` ({self.memory_burn_in}) only fills the memory bank, and memory_type='none' "
                 "has none: set --policy.memory_burn_in=0."
+            )
+        if self.memory_keep_first_frame and self.memory_type == "none":
+            raise ValueError(
+                "`memory_keep_first_frame` keeps an entry in the memory bank, and memory_type='none' has none: "
+                "set --policy.memory_keep_first_frame=false."
             )
         if self.memory_entry_gradient and self.memory_type == "none":
             raise ValueError(

@@ -69,6 +69,7 @@ def model_card(
         "retrieval layers / heads": f"{config.n_retrieval_layers} / {config.memory_num_heads}",
         "timestep encoding": config.memory_timestep_encoding,
         "token positions in retrieval": config.memory_token_positions,
+        "episode's first frame kept in training banks": config.memory_keep_first_frame,
         "fusion": config.memory_fusion,
         "consolidation": config.memory_consolidation,
         "written to the bank": config.memory_write,

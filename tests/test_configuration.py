@@ -100,6 +100,7 @@ def test_saved_config_round_trips(tmp_path):
         ({"memory_stride": 0}, "memory_stride"),
         ({"memory_type": "none", "memory_entry_gradient": True}, "memory_entry_gradient"),
         ({"memory_type": "none", "memory_token_positions": True}, "memory_token_positions"),
+        ({"memory_type": "none", "memory_keep_first_frame": True}, "memory_keep_first_frame"),
         ({"llm_config": {"hidden_size": 8}}, "model_type"),
     ],
 )

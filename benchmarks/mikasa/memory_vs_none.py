@@ -57,7 +57,7 @@ WIDE_LLM = yaml.safe_dump(
 # name -> (memory_type, policy overrides). The others after the first two are not the authors' training:
 # entry gradients (memory_entry_gradient), a 4-head retrieval (the authors' block has one head), retrieval
 # queries and keys placed by token (memory_token_positions), and a wider LLM (llm_config), with its
-# no-memory twin and with entry gradients.
+# no-memory twin, with entry gradients, and with the episode's first frame kept in the training banks.
 VARIANTS = {
     "memory": ("both", {}),
     "no memory": ("none", {}),
@@ -70,10 +70,21 @@ VARIANTS = {
         "both",
         {"memory_num_heads": "4", "memory_entry_gradient": "true", "llm_config": WIDE_LLM},
     ),
+    # memory_keep_first_frame: every training bank that reaches past the start holds step 0 (the cue
+    # frame), as every inference bank does; without it only 6 of an episode's 30 samples do
+    "memory + 4 heads + entry gradient + LLM 2 x 128 + first frame kept": (
+        "both",
+        {
+            "memory_num_heads": "4",
+            "memory_entry_gradient": "true",
+            "llm_config": WIDE_LLM,
+            "memory_keep_first_frame": "true",
+        },
+    ),
 }
 # The cpu preset at the memory demo's settings: a call every 4 steps, chunks of 8, windows of 3 frames 4
-# steps apart and a burn-in of 3 more (24 steps back: the cue from any step of a 30-step episode), lr 1e-3,
-# no augmentation.
+# steps apart and a burn-in of 3 more (the 6 frames span 20 steps: step 0 is within reach of the samples
+# at steps 0-20), lr 1e-3, no augmentation.
 SETTINGS = TrainSettings(preset="cpu", steps=2000)
 # The demonstrations' noise injection (DART): executed actions get this much Gaussian noise, the recorded
 # ones are the expert's; at 0.1 (about 1 cm per step) the ShellGameTouch expert succeeded in 200 of the 203
