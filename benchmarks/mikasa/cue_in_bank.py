@@ -23,7 +23,7 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
 from benchmarks.harness import config, results_path, write_results
-from lerobot_policy_memoryvla.training_window import keep_first_frame
+from lerobot_policy_memoryvla.training_window import keep_first_frame, memory_timesteps
 
 from .memory_vs_none import SETTINGS
 
@@ -45,7 +45,7 @@ def bank_frames(lengths: list[int], keep: bool) -> tuple[torch.Tensor, torch.Ten
     frame = torch.cat([torch.arange(n) for n in lengths]).double()  # [N]
     offsets = torch.tensor(settings.observation_delta_indices, dtype=frame.dtype)  # [F]
     valid = frame[:, None] + offsets >= 0  # [N, F] what LeRobot does not flag as padding
-    timesteps = ((frame[:, None] + offsets) / settings.memory_stride).float()  # [N, F]
+    timesteps = memory_timesteps(frame, settings)  # [N, F]
     if keep:
         keep_first_frame(valid, timesteps, frame, settings)
     slots = torch.where(valid, (timesteps * settings.memory_stride).round().long(), -1)  # [N, F]
