@@ -264,6 +264,12 @@ def slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")
 
 
+def run_tag(checkpoint: Path) -> str:
+    """The slug of the run a model of ``Study.checkpoint``'s run folder belongs to
+    (``train_<slug>/checkpoints/last/<model>``): the name its evaluations and logs go by."""
+    return checkpoint.parents[2].name.removeprefix("train_")
+
+
 class Study:
     """The skeleton of a memory experiment: expert demonstrations recorded once, checkpoints trained once,
     one result per variant kept in ``<output>/results.json`` as soon as it is done (a rerun resumes where

@@ -34,7 +34,15 @@ from lerobot.utils.constants import OBS_IMAGES
 from benchmarks.harness import study_parser
 from lerobot_policy_memoryvla.envs import MikasaEnv
 from lerobot_policy_memoryvla.envs.mikasa.env_config import OUTCOMES
-from lerobot_policy_memoryvla.experiment import Clock, Study, TrainSettings, bar_plot, evaluate, pooled
+from lerobot_policy_memoryvla.experiment import (
+    Clock,
+    Study,
+    TrainSettings,
+    bar_plot,
+    evaluate,
+    pooled,
+    run_tag,
+)
 from lerobot_policy_memoryvla.presets import PRESETS, resized_llama
 
 EVAL_SEED = 4242424242  # the evaluation seed of the Mikasa-Robo benchmark's protocol
@@ -176,7 +184,7 @@ def main() -> None:
 
             def run(task=task, key=key, name=name, settings=settings, dataset=dataset) -> dict:
                 checkpoint = study.checkpoint(dataset, f"{key} {name}", settings)
-                tag = checkpoint.parents[2].name.removeprefix("train_")
+                tag = run_tag(checkpoint)
                 row = evaluate_seed_sets(
                     checkpoint,
                     task,

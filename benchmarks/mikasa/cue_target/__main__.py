@@ -52,7 +52,7 @@ from benchmarks.mikasa.memory_vs_none import (
 from lerobot_policy_memoryvla.envs import MikasaEnv
 from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
 from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
-from lerobot_policy_memoryvla.experiment import Study
+from lerobot_policy_memoryvla.experiment import Study, run_tag
 
 from .configuration_cue_target import CUE_TARGET_TYPE
 from .modeling_cue_target import CUE_STREAMS, MemoryVLACueTargetPolicy, plain_checkpoint
@@ -185,7 +185,7 @@ def main() -> None:
         cli = [sys.executable, "-m", "benchmarks.mikasa.cue_target.lerobot_train"]
         checkpoint = study.checkpoint(dataset, f"{key} {name}", settings, cli)
         plain = plain_checkpoint(checkpoint, checkpoint.with_name("plain_model"))
-        tag = checkpoint.parents[2].name.removeprefix("train_")
+        tag = run_tag(checkpoint)
         logs = sorted(args.output.glob(f"train_{tag}*.log"))
         row = evaluate_seed_sets(
             plain,
