@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import os
 import re
 import shutil
@@ -16,8 +17,12 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+
+from lerobot.datasets.dataset_tools import merge_datasets
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from .envs.common import TaskEnvConfig
 from .envs.recording import record
@@ -270,6 +275,22 @@ def run_tag(checkpoint: Path) -> str:
     return checkpoint.parents[2].name.removeprefix("train_")
 
 
+def _recorded_episodes(path: Path) -> int:
+    """Episodes saved in the LeRobotDataset at ``path`` (0: none there). LeRobot writes meta/info.json with
+    the first episode and counts each saved one there: a recording that stopped part way has fewer."""
+    info = path / "meta" / "info.json"
+    return json.loads(info.read_text())["total_episodes"] if info.exists() else 0
+
+
+def _record_part(job: tuple[TaskEnvConfig, int, Path, int, float]) -> int:
+    """``record`` ``episodes`` from ``seed`` into a fresh ``path`` (an interrupted recording's folder is
+    removed first); returns the episodes tried. One argument, for ``ProcessPoolExecutor.map``."""
+    env, episodes, path, seed, action_noise = job
+    shutil.rmtree(path, ignore_errors=True)
+    _, tried = record(env, episodes, path, repo_id=f"local/{path.name}", seed=seed, action_noise=action_noise)
+    return tried
+
+
 class Study:
     """The skeleton of a memory experiment: expert demonstrations recorded once, checkpoints trained once,
     one result per variant kept in ``<output>/results.json`` as soon as it is done (a rerun resumes where
@@ -302,25 +323,81 @@ class Study:
     ) -> Path:
         """``episodes`` expert demonstrations in ``env`` from ``seed`` (recorded unless already there, with
         ``record``'s ``action_noise``); the expert's success rate goes to ``results["experts"]``."""
-        path = self.output / f"data_{slug(name or env.task)}"
-        # LeRobot writes meta/info.json with the first episode and counts each saved one there: a recording
-        # that stopped part way has the file, with fewer episodes
-        info = path / "meta" / "info.json"
-        if not info.exists() or json.loads(info.read_text())["total_episodes"] < episodes:
-            shutil.rmtree(path, ignore_errors=True)  # an interrupted recording
-            self.clock.log(f"{env.task}: recording {episodes} expert episodes -> {path}")
-            _, tried = record(
-                env, episodes, path, repo_id=f"local/{path.name}", seed=seed, action_noise=action_noise
+        return self.demonstrations(env, [(seed, episodes)], name or env.task, action_noise)
+
+    def demonstrations(
+        self,
+        env: TaskEnvConfig,
+        parts: list[tuple[int, int]],
+        name: str,
+        action_noise: float = 0.0,
+        processes: int = 1,
+    ) -> Path:
+        """Expert demonstrations in ``env`` recorded in ``parts`` ((first seed, episodes) each, ``processes``
+        recordings at a time) and, when there are several, merged in order by LeRobot's ``merge_datasets``
+        into ``data_<name>, <total> demonstrations``. The first part is the dataset ``name``, the others
+        ``<name>, from seed <seed>``: a larger recording reuses a smaller one's parts. Each part, and the
+        merge, is recorded only when it is not already there. ``results["experts"]`` gets each part's
+        success rate and the merge's, with its parts (which tell each episode's seed range)."""
+        seeds = [seed for seed, _ in parts]
+        if len(set(seeds)) != len(seeds) or len(parts) == 0:
+            raise ValueError(f"parts need distinct first seeds, at least one; got {parts}")
+        names = self.part_names(parts, name)
+        paths = self.part_paths(parts, name)
+        missing = [i for i, path in enumerate(paths) if _recorded_episodes(path) < parts[i][1]]
+        for i in missing:
+            self.clock.log(
+                f"{env.task}: recording {parts[i][1]} expert episodes from seed {parts[i][0]} -> {paths[i]}"
             )
-            expert = {
-                "episodes": episodes,
-                "tried": tried,
-                "success": 100 * episodes / tried,
-                "action_noise": action_noise,
-            }
-            self.results.setdefault("experts", {})[name or env.task] = expert
+        jobs = [(env, parts[i][1], paths[i], parts[i][0], action_noise) for i in missing]
+        if processes > 1 and len(jobs) > 1:
+            # processes, not threads: the simulators hold the GIL; spawned, since a forked simulator or
+            # torch may hang
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(min(processes, len(jobs)), mp_context=context) as pool:
+                tried = list(pool.map(_record_part, jobs))
+        else:
+            tried = [_record_part(job) for job in jobs]
+        for i, n in zip(missing, tried, strict=True):
+            self._expert(names[i], parts[i][1], n, action_noise)
+        if len(parts) == 1:
+            return paths[0]
+        experts = self.results["experts"]
+        total = sum(episodes for _, episodes in parts)
+        merged_name = f"{name}, {total} demonstrations"
+        merged = self.output / f"data_{slug(merged_name)}"
+        recorded_parts = experts.get(merged_name, {}).get("parts")
+        # merged again unless this merge of these parts was finished: a part recorded again (or a total
+        # made of other parts) would leave it stale
+        if missing or recorded_parts != [list(part) for part in parts] or _recorded_episodes(merged) < total:
+            shutil.rmtree(merged, ignore_errors=True)
+            self.clock.log(f"merging {len(parts)} recordings ({total} episodes) -> {merged}")
+            recordings = [LeRobotDataset(f"local/{path.name}", root=path) for path in paths]
+            merge_datasets(recordings, output_repo_id=f"local/{merged.name}", output_dir=merged)
+            self._expert(merged_name, total, sum(experts[n]["tried"] for n in names), action_noise)
+            experts[merged_name]["parts"] = [list(part) for part in parts]
             self.save()
-        return path
+        return merged
+
+    @staticmethod
+    def part_names(parts: list[tuple[int, int]], name: str) -> list[str]:
+        """The names of ``demonstrations``' recordings of ``parts`` (their experts' keys)."""
+        return [name] + [f"{name}, from seed {seed}" for seed, _ in parts[1:]]
+
+    def part_paths(self, parts: list[tuple[int, int]], name: str) -> list[Path]:
+        """The folders of ``demonstrations``' recordings of ``parts``."""
+        return [self.output / f"data_{slug(n)}" for n in self.part_names(parts, name)]
+
+    def _expert(self, name: str, episodes: int, tried: int, action_noise: float) -> None:
+        """Keep the expert's success rate on the recording ``name``."""
+        expert = {
+            "episodes": episodes,
+            "tried": tried,
+            "success": 100 * episodes / tried,
+            "action_noise": action_noise,
+        }
+        self.results.setdefault("experts", {})[name] = expert
+        self.save()
 
     def checkpoint(
         self, dataset: Path, name: str, settings: TrainSettings, cli: list[str] | None = None

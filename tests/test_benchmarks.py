@@ -61,6 +61,65 @@ def test_a_recording_interrupted_part_way_is_recorded_again(tmp_path, monkeypatc
     assert calls == [3]
 
 
+def test_more_demonstrations_are_recorded_in_parts_from_seeds_apart():
+    from benchmarks.mikasa.memory_vs_none import recording_parts, row_key
+
+    assert recording_parts(200, 0, 100) == [(0, 200)]
+    assert recording_parts(200, 250, 100) == [(0, 200), (1000, 100), (2000, 100), (3000, 50)]
+    seeds = [first for first, _ in recording_parts(200, 1000, 100)]
+    assert seeds == [0, 1000, 2000, 3000, 4000, 6000, 7000, 8000, 9000, 10000, 11000]  # not cue_probe's 5000
+    with pytest.raises(ValueError, match="--part-episodes 600: at most 500"):
+        recording_parts(200, 600, 600)  # its seeds would run into the next part's
+    assert row_key("T", "wrist", 1e-4, 400) == "T, wrist camera, 400 demonstrations, vision lr 0.0001"
+
+
+def test_demonstrations_in_parts_are_recorded_and_merged_once(tmp_path, monkeypatch):
+    import lerobot_policy_memoryvla.experiment as experiment
+
+    def info(path, episodes):
+        (path / "meta").mkdir(parents=True)
+        (path / "meta" / "info.json").write_text(json.dumps({"total_episodes": episodes}))
+
+    recorded, merged = [], []
+
+    def fake_record(env, episodes, path, seed, **kwargs):
+        recorded.append((seed, episodes))
+        info(path, episodes)
+        return path, episodes + 1  # one expert failure per part
+
+    def fake_merge(datasets, output_repo_id, output_dir):
+        merged.append([d.root.name for d in datasets])
+        info(output_dir, sum(d.episodes for d in datasets))
+
+    monkeypatch.setattr(experiment, "record", fake_record)
+    monkeypatch.setattr(experiment, "merge_datasets", fake_merge)
+    monkeypatch.setattr(
+        experiment,
+        "LeRobotDataset",
+        lambda repo_id, root: types.SimpleNamespace(
+            root=root, episodes=json.loads((root / "meta" / "info.json").read_text())["total_episodes"]
+        ),
+    )
+    study = Study(tmp_path / "work", tmp_path / "results", "x")
+    env = types.SimpleNamespace(task="task")
+    path = study.demonstrations(env, [(0, 2), (1000, 1)], "task")
+    assert path == tmp_path / "work" / "data_task_3_demonstrations"
+    assert recorded == [(0, 2), (1000, 1)] and merged == [["data_task", "data_task_from_seed_1000"]]
+    expert = study.results["experts"]["task, 3 demonstrations"]
+    assert expert["tried"] == 5 and expert["parts"] == [[0, 2], [1000, 1]]
+    assert study.demonstrations(env, [(0, 2), (1000, 1)], "task") == path  # all there: reused
+    assert len(recorded) == 2 and len(merged) == 1
+    study.demonstrations(env, [(0, 2), (2000, 1)], "task")  # the same total from another part: merged again
+    assert recorded[-1] == (2000, 1) and merged[-1] == ["data_task", "data_task_from_seed_2000"]
+
+
+def test_demonstrations_refuse_parts_that_share_a_first_seed(tmp_path):
+    study = Study(tmp_path / "work", tmp_path / "results", "x")
+    env = types.SimpleNamespace(task="task")
+    with pytest.raises(ValueError, match=r"distinct first seeds.*\(0, 2\), \(0, 1\)"):
+        study.demonstrations(env, [(0, 2), (0, 1)], "task")
+
+
 @pytest.mark.slow
 def test_a_checkpoint_with_fewer_steps_is_resumed_to_the_steps_asked_and_one_with_more_refused(tmp_path):
     from lerobot_policy_memoryvla.envs import MemorySuiteEnv

@@ -115,17 +115,21 @@ def test_the_cue_target_config_and_labels_are_checked(labels, tmp_path):
 
 @pytest.mark.slow
 def test_the_cue_target_benchmark_finds_each_episodes_seed_trains_and_evaluates_the_plain_policy(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
     from benchmarks.mikasa.cue_target.__main__ import UNTAUGHT
     from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
     from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
 
-    key = "ShellGameTouch-VLA-v0, wrist camera, vision lr 0.0001"
-    results_dir, work = tmp_path / "results", tmp_path / "work"
+    # two demonstrations from seed 0 and one more from seed 1000, recorded side by side and merged
+    key = "ShellGameTouch-VLA-v0, wrist camera, 3 demonstrations, vision lr 0.0001"
+    results_dir, work, demos = tmp_path / "results", tmp_path / "work", tmp_path / "demos"
     results_dir.mkdir()
     untaught = {"success": 14.0, "interval": [8.5, 22.1], "episodes": 100, "train_steps": 3000}
     untaught["outcomes"] = {"right target not held": 2.0, "wrong target": 34.0, "none reached": 50.0}
     (results_dir / "memory_vs_none.json").write_text(json.dumps({key: {UNTAUGHT: untaught}}))
     args = ["--episodes", "2", "--steps", "2", "--eval-episodes", "1", "--far-seed-episodes", "1"]
+    args += ["--more-episodes", "1", "--part-episodes", "1", "--record-processes", "2"]
     args += [
         "--held-out-episodes",
         "2",
@@ -134,15 +138,28 @@ def test_the_cue_target_benchmark_finds_each_episodes_seed_trains_and_evaluates_
         "--results",
         str(results_dir),
         "--demonstrations",
-        str(tmp_path / "demos"),
+        str(demos),
     ]
     run(sys.executable, "-m", "benchmarks.mikasa.cue_target", *args, cwd=ROOT)
-    labels = json.loads((work / "cue_labels_data_shellgametouch_vla_v0_wrist_camera.json").read_text())
-    tried = json.loads((tmp_path / "demos" / "results.json").read_text())["experts"][
-        f"{key.split(', vision')[0]}"
-    ]
-    assert len(labels["seeds"]) == 2 and labels["seeds"] == sorted(labels["seeds"])
-    assert labels["seeds"][-1] == tried["tried"] - 1  # the recorder's last try succeeded, as each kept one
+    name = "data_shellgametouch_vla_v0_wrist_camera"
+    labels = json.loads((work / f"cue_labels_{name}_3_demonstrations.json").read_text())
+    experts = json.loads((demos / "results.json").read_text())["experts"]
+    first, more = (
+        experts["ShellGameTouch-VLA-v0, wrist camera"],
+        experts["ShellGameTouch-VLA-v0, wrist camera, from seed 1000"],
+    )
+    merged = experts["ShellGameTouch-VLA-v0, wrist camera, 3 demonstrations"]
+    assert merged["parts"] == [[0, 2], [1000, 1]] and merged["tried"] == first["tried"] + more["tried"]
+    # each part's seeds, found from its own first seed; the recorder's last try succeeded, as each kept one
+    assert labels["seeds"][:2] == sorted(labels["seeds"][:2]) and labels["seeds"][1] == first["tried"] - 1
+    assert labels["seeds"][2] == 1000 + more["tried"] - 1
+    recording = LeRobotDataset("local/merged", root=demos / f"{name}_3_demonstrations")
+    part = LeRobotDataset("local/part", root=demos / f"{name}_from_seed_1000")
+    assert (
+        recording.meta.total_episodes == 3
+    )  # the parts in order: the merge's last episode is the last part's
+    last = int(recording.meta.episodes["dataset_from_index"][2])
+    assert torch.equal(recording[last]["action"], part[0]["action"])
     env = make_mikasa_env("ShellGameTouch-VLA-v0")
     try:
         for seed, slot, cue_steps in zip(*labels.values(), strict=True):
@@ -159,5 +176,9 @@ def test_the_cue_target_benchmark_finds_each_episodes_seed_trains_and_evaluates_
         assert held_out[stream] in (0.0, 50.0, 100.0)
     config = json.loads((Path(taught["plain checkpoint"]) / "config.json").read_text())
     assert config["type"] == "memoryvla" and "cue_labels" not in config and config["memory_entry_gradient"]
+    trained = json.loads(
+        (Path(taught["plain checkpoint"]).parent / "pretrained_model" / "train_config.json").read_text()
+    )
+    assert trained["dataset"]["root"] == str(demos / f"{name}_3_demonstrations")  # trained on the merge
     table = (results_dir / "cue_target.md").read_text()
     assert f"| {UNTAUGHT} | 14.0% [8.5, 22.1] |" in table and f"| {UNTAUGHT} + cue target 1 |" in table

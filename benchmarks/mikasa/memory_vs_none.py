@@ -14,9 +14,12 @@ reused (a checkpoint trained for fewer than ``--steps`` is trained on to them), 
 (``--variants memory`` and ``--variants "no memory"``, ``--threads 1``) can train side by side before a
 last run with both writes the table. ``--vision-lr`` trains the vision backbones at
 their own lr (``--policy.vision_lr``) on the same demonstrations, in rows of their own.
+``--more-episodes M`` adds M demonstrations to the ``--episodes`` from seed 0, recorded in parts of
+``--part-episodes`` (the k-th from seed k * 1000, ``--record-processes`` of them at a time) and merged by
+LeRobot's ``merge_datasets``; its rows are named by the merged count ("..., 400 demonstrations").
 
     python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--camera wrist]
-        [--vision-lr 1e-4] [--output outputs/mikasa]
+        [--vision-lr 1e-4] [--more-episodes 200 --record-processes 2] [--output outputs/mikasa]
 
 Needs ``make mikasa``. Not part of CI: tens of minutes of training per variant on a 2-core CPU.
 """
@@ -48,6 +51,11 @@ from lerobot_policy_memoryvla.presets import PRESETS, resized_llama
 EVAL_SEED = 4242424242  # the evaluation seed of the Mikasa-Robo benchmark's protocol
 FAR_SEED = 7_000_000  # seeds far from the benchmark's and the demonstrations'
 RECORD_SEED = 0  # the first seed of the recorded demonstrations
+# --more-episodes are recorded in parts, each from a multiple of SEED_BLOCK (a part of 100 tries about 102
+# seeds), in order from 1000, skipping the block of the probes' episodes (cue_probe, read_capacity and
+# cue_target's held-out cue frames: at most 480 from seed 5000), below the far seeds.
+SEED_BLOCK = 1000
+PROBE_SEEDS = range(5000, 6000)
 # The paper's Table (Mikasa-Robo, 100 episodes per task): task -> (MemoryVLA, pi0) success in %.
 PAPER = {
     "ShellGameTouch": (88, 33),
@@ -120,11 +128,53 @@ def family(task: str) -> str:
     return task.split("-")[0]
 
 
-def row_key(task: str, camera: str, vision_lr: float | None = None) -> str:
-    """The table's row (and checkpoint) name of ``task`` seen through ``camera``, its vision backbones
-    trained at ``vision_lr`` (None: the optimizer's lr); without ``vision_lr`` also the dataset's name."""
+def row_key(task: str, camera: str, vision_lr: float | None = None, demonstrations: int | None = None) -> str:
+    """The table's row (and checkpoint) name of ``task`` seen through ``camera``, trained on
+    ``demonstrations`` merged ones (None: the first recording alone), its vision backbones trained at
+    ``vision_lr`` (None: the optimizer's lr); without ``vision_lr`` also the dataset's name."""
     key = task if camera == "top" else f"{task}, {camera} camera"
+    key = key if demonstrations is None else f"{key}, {demonstrations} demonstrations"
     return key if vision_lr is None else f"{key}{VISION_LR_ROW}{vision_lr:g}"
+
+
+def recording_parts(episodes: int, more: int, part: int) -> list[tuple[int, int]]:
+    """``Study.demonstrations``' parts: ``episodes`` from RECORD_SEED (the recording every row without
+    --more-episodes trains on), then ``more`` in parts of up to ``part`` episodes, each from the next
+    multiple of SEED_BLOCK outside PROBE_SEEDS."""
+    if part > SEED_BLOCK // 2:
+        raise ValueError(
+            f"--part-episodes {part}: at most {SEED_BLOCK // 2}, so that a part's seeds (its episodes and "
+            f"the expert's failures) stay within the {SEED_BLOCK} from its first"
+        )
+    firsts = (s for s in range(SEED_BLOCK, FAR_SEED, SEED_BLOCK) if s not in PROBE_SEEDS)
+    sizes = [min(part, more - done) for done in range(0, more, part)]
+    return [(RECORD_SEED, episodes)] + [
+        (first, n) for first, n in zip(firsts, sizes, strict=False)
+    ]  # firsts: more than enough
+
+
+def add_recording_arguments(parser) -> None:
+    """The options of ``recording_parts`` and of their recording, shared with ``cue_target``."""
+    parser.add_argument(
+        "--action-noise", type=float, default=ACTION_NOISE, help="the recorder's DART noise; 0 = none"
+    )
+    parser.add_argument(
+        "--more-episodes", type=int, default=0, help="demonstrations beyond --episodes, merged with them"
+    )
+    parser.add_argument("--part-episodes", type=int, default=100, help="episodes per part of --more-episodes")
+    parser.add_argument(
+        "--record-processes", type=int, default=1, help="parts recorded at a time, one process each"
+    )
+
+
+def demonstrations(study: Study, task: str, camera: str, args) -> tuple[Path, int | None]:
+    """``task``'s expert demonstrations seen through ``camera`` (whole episodes: they hold still at the
+    target after the first success) as ``args`` asks for them, and their merged count (None: not merged)."""
+    parts = recording_parts(args.episodes, args.more_episodes, args.part_episodes)
+    env = MikasaEnv(task=task, end_on_success=False, wrist_camera=camera == "wrist")
+    name = dataset_key(row_key(task, camera))
+    path = study.demonstrations(env, parts, name, args.action_noise, args.record_processes)
+    return path, sum(n for _, n in parts) if len(parts) > 1 else None
 
 
 def dataset_key(key: str) -> str:
@@ -160,9 +210,7 @@ def main() -> None:
         help=f"the vision backbones' lr (--policy.vision_lr; default: the lr, {SETTINGS.lr:g})",
     )
     parser.add_argument("--name", default="memory_vs_none", help="results/<name>.{json,md,png}")
-    parser.add_argument(
-        "--action-noise", type=float, default=ACTION_NOISE, help="the recorder's DART noise; 0 = none"
-    )
+    add_recording_arguments(parser)
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
     wrist = args.camera == "wrist"
@@ -170,15 +218,8 @@ def main() -> None:
     if args.vision_lr is not None:
         row_overrides["vision_lr"] = f"{args.vision_lr:g}"
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
-        key = row_key(task, args.camera, args.vision_lr)
-        # whole episodes: the demonstrations hold still at the target after the first success
-        dataset = study.dataset(
-            MikasaEnv(task=task, end_on_success=False, wrist_camera=wrist),
-            args.episodes,
-            seed=RECORD_SEED,
-            name=dataset_key(key),
-            action_noise=args.action_noise,
-        )
+        dataset, merged = demonstrations(study, task, args.camera, args)
+        key = row_key(task, args.camera, args.vision_lr, merged)
         for name in [v.strip() for v in args.variants.split(",")]:
             settings = variant_settings(name, args.steps, args.threads, row_overrides)
 

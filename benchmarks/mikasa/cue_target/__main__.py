@@ -20,10 +20,15 @@ If the taught entry holds the slot on unseen episodes (those scores, and ``cue_p
 but the choice stays at chance, retrieval or the action expert does not use what the bank holds; if the
 choice rises towards the told-the-mug bound (``told_slot``: 65-70%), the bottleneck was writing the cue.
 
+``--more-episodes`` trains on more demonstrations, as ``memory_vs_none`` records and merges them (the
+labels are found part by part, from each part's first seed).
+
     python -m benchmarks.mikasa.cue_target [--cue-weight 1] [--steps 3000] [--threads N]
+        [--more-episodes 200 --record-processes 2]
         [--demonstrations outputs/mikasa_dart] [--output outputs/mikasa_cue_target]
 
-Needs ``make mikasa`` and ``memory_vs_none``'s results for the untaught row (results/memory_vs_none.json).
+Needs ``make mikasa``. The untaught row on the same demonstrations, when ``memory_vs_none`` has it
+(results/memory_vs_none.json), is shown beside the taught one.
 Not part of CI: about 70 minutes of training on a 2-core CPU, then 11-14 + 6-7 of evaluation.
 """
 
@@ -40,16 +45,17 @@ from lerobot.utils.constants import OBS_IMAGES, OBS_LANGUAGE_ATTENTION_MASK, OBS
 
 from benchmarks.harness import load_checkpoint, policy_batch, study_parser
 from benchmarks.mikasa.memory_vs_none import (
-    ACTION_NOISE,
     FAR_SEED,
     RECORD_SEED,
+    add_recording_arguments,
     dataset_key,
+    demonstrations,
     evaluate_seed_sets,
+    recording_parts,
     row_key,
     table,
     variant_settings,
 )
-from lerobot_policy_memoryvla.envs import MikasaEnv
 from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
 from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
 from lerobot_policy_memoryvla.experiment import Study, run_tag
@@ -96,6 +102,24 @@ def episode_labels(dataset: Path, first_seed: int = RECORD_SEED) -> dict[str, li
         seed += 1
     env.close()
     return labels
+
+
+def labels(study: Study, dataset: Path, parts: list[tuple[int, int]], paths: list[Path]) -> Path:
+    """The JSON file of ``episode_labels`` for ``dataset``, recorded in ``parts`` (the recordings at
+    ``paths``, merged in order): found part by part from each part's first seed, each part's labels kept in
+    a file of its own."""
+    joined: dict[str, list[int]] = {}
+    for (seed, _), path in zip(parts, paths, strict=True):
+        part_file = study.output / f"cue_labels_{path.name}.json"
+        if not part_file.exists():
+            study.clock.log(f"finding the seeds of {path}'s episodes, from seed {seed}")
+            part_file.write_text(json.dumps(episode_labels(path, seed)) + "\n")
+        for label, values in json.loads(part_file.read_text()).items():
+            joined.setdefault(label, []).extend(values)
+    merged = study.output / f"cue_labels_{dataset.name}.json"
+    if len(parts) > 1:
+        merged.write_text(json.dumps(joined) + "\n")
+    return merged
 
 
 def held_out_accuracy(checkpoint: Path, episodes: int, first_seed: int = HELD_OUT_SEED) -> dict[str, float]:
@@ -146,31 +170,17 @@ def main() -> None:
         "--held-out-episodes", type=int, default=120, help="cue frames on which the trained heads are scored"
     )
     parser.add_argument("--threads", type=int, default=None, help="torch threads of lerobot-train")
+    add_recording_arguments(parser)
     args = parser.parse_args()
-    key = row_key(TASK, CAMERA, args.vision_lr)
-    untaught_file = args.results / "memory_vs_none.json"
-    untaught = (
-        json.loads(untaught_file.read_text()).get(key, {}).get(UNTAUGHT) if untaught_file.exists() else None
-    )
-    if untaught is None:
-        raise FileNotFoundError(
-            f"{untaught_file} has no row {key!r} / {UNTAUGHT!r}: run "
-            f"python -m benchmarks.mikasa.memory_vs_none --camera {CAMERA} --vision-lr {args.vision_lr:g} "
-            f"--variants {UNTAUGHT!r} first"
-        )
     recordings = Study(args.demonstrations, args.results, "memory_vs_none")
-    dataset = recordings.dataset(
-        MikasaEnv(task=TASK, end_on_success=False, wrist_camera=True),
-        args.episodes,
-        seed=RECORD_SEED,
-        name=dataset_key(key),
-        action_noise=ACTION_NOISE,
-    )
+    dataset, merged = demonstrations(recordings, TASK, CAMERA, args)
+    key = row_key(TASK, CAMERA, args.vision_lr, merged)
+    untaught_file = args.results / "memory_vs_none.json"
+    untaught_rows = json.loads(untaught_file.read_text()) if untaught_file.exists() else {}
     study = Study(args.output, args.results, "cue_target")
-    labels_file = args.output / f"cue_labels_{dataset.name}.json"
-    if not labels_file.exists():
-        study.clock.log(f"finding the seeds of {dataset}'s episodes")
-        labels_file.write_text(json.dumps(episode_labels(dataset)) + "\n")
+    parts = recording_parts(args.episodes, args.more_episodes, args.part_episodes)
+    paths = recordings.part_paths(parts, dataset_key(row_key(TASK, CAMERA)))
+    labels_file = labels(study, dataset, parts, paths)
     name = f"{UNTAUGHT} + cue target {args.cue_weight:g}"
     overrides = {
         "image_key": f"{OBS_IMAGES}.{CAMERA}",
@@ -212,9 +222,20 @@ def main() -> None:
         return row
 
     taught = study.variant(key, name, run=run)
-    rows = {key: {UNTAUGHT: untaught, name: taught}}
-    experts = recordings.results.get("experts", {})
-    study.publish(table(rows, experts, names=[UNTAUGHT, name]))
+    if UNTAUGHT not in untaught_rows.get(key, {}):
+        print(
+            f"(no untaught row {key!r} / {UNTAUGHT!r} in {untaught_file} to show beside it: python -m "
+            f"benchmarks.mikasa.memory_vs_none with the same demonstrations and --variants {UNTAUGHT!r})"
+        )
+    # every row trained here (one per recording), each after its untaught twin where there is one
+    rows = {
+        row: {UNTAUGHT: untaught_rows[row][UNTAUGHT]} | variants
+        if UNTAUGHT in untaught_rows.get(row, {})
+        else variants
+        for row, variants in study.results.items()
+    }
+    names = [UNTAUGHT, *dict.fromkeys(n for variants in study.results.values() for n in variants)]
+    study.publish(table(rows, recordings.results.get("experts", {}), names=names))
     accuracy = {stream: taught[f"cue accuracy, {stream}, last log window"] for stream in CUE_STREAMS}
     print(f"the cue heads, last log window: accuracy {accuracy}, loss {taught['cue loss, last log window']}")
 
