@@ -15,8 +15,9 @@ reused (a checkpoint trained for fewer than ``--steps`` is trained on to them), 
 last run with both writes the table. ``--vision-lr`` trains the vision backbones at
 their own lr (``--policy.vision_lr``) on the same demonstrations, in rows of their own.
 ``--more-episodes M`` adds M demonstrations to the ``--episodes`` from seed 0, recorded in parts of
-``--part-episodes`` (the k-th from seed k * 1000, ``--record-processes`` of them at a time) and merged by
-LeRobot's ``merge_datasets``; its rows are named by the merged count ("..., 400 demonstrations").
+``--part-episodes`` (from seeds 1000, 2000, ..., skipping the probes' 5000-5999; ``--record-processes`` of
+them at a time) and merged by LeRobot's ``merge_datasets``; its rows are named by the merged count
+("..., 400 demonstrations").
 
     python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--camera wrist]
         [--vision-lr 1e-4] [--more-episodes 200 --record-processes 2] [--output outputs/mikasa]
