@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import yaml
@@ -147,11 +147,10 @@ def recording_parts(episodes: int, more: int, part: int) -> list[tuple[int, int]
             f"--part-episodes {part}: at most {SEED_BLOCK // 2}, so that a part's seeds (its episodes and "
             f"the expert's failures) stay within the {SEED_BLOCK} from its first"
         )
-    firsts = (s for s in range(SEED_BLOCK, FAR_SEED, SEED_BLOCK) if s not in PROBE_SEEDS)
     sizes = [min(part, more - done) for done in range(0, more, part)]
-    return [(RECORD_SEED, episodes)] + [
-        (first, n) for first, n in zip(firsts, sizes, strict=False)
-    ]  # firsts: more than enough
+    # far more first seeds than sizes: zip stops at the sizes
+    firsts = (s for s in range(SEED_BLOCK, FAR_SEED, SEED_BLOCK) if s not in PROBE_SEEDS)
+    return [(RECORD_SEED, episodes), *zip(firsts, sizes, strict=False)]
 
 
 def add_recording_arguments(parser) -> None:
@@ -168,14 +167,28 @@ def add_recording_arguments(parser) -> None:
     )
 
 
-def demonstrations(study: Study, task: str, camera: str, args) -> tuple[Path, int | None]:
+@dataclass(frozen=True)
+class Demonstrations:
+    """A task's recording as ``--episodes`` and ``--more-episodes`` ask for it."""
+
+    path: Path  # the dataset to train on: the merge of the parts, or the one part
+    parts: list[tuple[int, int]]  # (first seed, episodes) of each part, in the merge's order
+    part_paths: list[Path]  # each part's dataset
+
+    @property
+    def merged(self) -> int | None:
+        """The merge's episode count (the rows' "..., N demonstrations"); None for a single part."""
+        return sum(n for _, n in self.parts) if len(self.parts) > 1 else None
+
+
+def demonstrations(study: Study, task: str, camera: str, args) -> Demonstrations:
     """``task``'s expert demonstrations seen through ``camera`` (whole episodes: they hold still at the
-    target after the first success) as ``args`` asks for them, and their merged count (None: not merged)."""
+    target after the first success) as ``args`` asks for them, recorded unless already there."""
     parts = recording_parts(args.episodes, args.more_episodes, args.part_episodes)
     env = MikasaEnv(task=task, end_on_success=False, wrist_camera=camera == "wrist")
     name = dataset_key(row_key(task, camera))
     path = study.demonstrations(env, parts, name, args.action_noise, args.record_processes)
-    return path, sum(n for _, n in parts) if len(parts) > 1 else None
+    return Demonstrations(path, parts, study.part_paths(parts, name))
 
 
 def dataset_key(key: str) -> str:
@@ -219,8 +232,9 @@ def main() -> None:
     if args.vision_lr is not None:
         row_overrides["vision_lr"] = f"{args.vision_lr:g}"
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
-        dataset, merged = demonstrations(study, task, args.camera, args)
-        key = row_key(task, args.camera, args.vision_lr, merged)
+        recording = demonstrations(study, task, args.camera, args)
+        dataset = recording.path
+        key = row_key(task, args.camera, args.vision_lr, recording.merged)
         for name in [v.strip() for v in args.variants.split(",")]:
             settings = variant_settings(name, args.steps, args.threads, row_overrides)
 

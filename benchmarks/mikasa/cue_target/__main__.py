@@ -47,11 +47,10 @@ from benchmarks.harness import load_checkpoint, policy_batch, study_parser
 from benchmarks.mikasa.memory_vs_none import (
     FAR_SEED,
     RECORD_SEED,
+    Demonstrations,
     add_recording_arguments,
-    dataset_key,
     demonstrations,
     evaluate_seed_sets,
-    recording_parts,
     row_key,
     table,
     variant_settings,
@@ -104,20 +103,19 @@ def episode_labels(dataset: Path, first_seed: int = RECORD_SEED) -> dict[str, li
     return labels
 
 
-def labels(study: Study, dataset: Path, parts: list[tuple[int, int]], paths: list[Path]) -> Path:
-    """The JSON file of ``episode_labels`` for ``dataset``, recorded in ``parts`` (the recordings at
-    ``paths``, merged in order): found part by part from each part's first seed, each part's labels kept in
-    a file of its own."""
+def labels(study: Study, recording: Demonstrations) -> Path:
+    """The JSON file of ``episode_labels`` for ``recording``'s dataset: found part by part from each part's
+    first seed, each part's labels kept in a file of its own, and joined in the merge's order."""
     joined: dict[str, list[int]] = {}
-    for (seed, _), path in zip(parts, paths, strict=True):
+    for (seed, _), path in zip(recording.parts, recording.part_paths, strict=True):
         part_file = study.output / f"cue_labels_{path.name}.json"
         if not part_file.exists():
             study.clock.log(f"finding the seeds of {path}'s episodes, from seed {seed}")
             part_file.write_text(json.dumps(episode_labels(path, seed)) + "\n")
         for label, values in json.loads(part_file.read_text()).items():
             joined.setdefault(label, []).extend(values)
-    merged = study.output / f"cue_labels_{dataset.name}.json"
-    if len(parts) > 1:
+    merged = study.output / f"cue_labels_{recording.path.name}.json"
+    if recording.merged:
         merged.write_text(json.dumps(joined) + "\n")
     return merged
 
@@ -173,14 +171,13 @@ def main() -> None:
     add_recording_arguments(parser)
     args = parser.parse_args()
     recordings = Study(args.demonstrations, args.results, "memory_vs_none")
-    dataset, merged = demonstrations(recordings, TASK, CAMERA, args)
-    key = row_key(TASK, CAMERA, args.vision_lr, merged)
+    recording = demonstrations(recordings, TASK, CAMERA, args)
+    dataset = recording.path
+    key = row_key(TASK, CAMERA, args.vision_lr, recording.merged)
     untaught_file = args.results / "memory_vs_none.json"
     untaught_rows = json.loads(untaught_file.read_text()) if untaught_file.exists() else {}
     study = Study(args.output, args.results, "cue_target")
-    parts = recording_parts(args.episodes, args.more_episodes, args.part_episodes)
-    paths = recordings.part_paths(parts, dataset_key(row_key(TASK, CAMERA)))
-    labels_file = labels(study, dataset, parts, paths)
+    labels_file = labels(study, recording)
     name = f"{UNTAUGHT} + cue target {args.cue_weight:g}"
     overrides = {
         "image_key": f"{OBS_IMAGES}.{CAMERA}",
