@@ -113,6 +113,27 @@ def test_the_cue_target_config_and_labels_are_checked(labels, tmp_path):
         policy.forward(batch)
 
 
+def test_each_taught_variant_is_published_after_its_untaught_twin_where_one_exists():
+    from benchmarks.mikasa.cue_target.__main__ import UNTAUGHT, beside_untaught
+
+    placed = f"{UNTAUGHT} + token positions"
+    taught = {
+        "200": {f"{UNTAUGHT} + cue target 1": {"success": 7.0}},
+        "400": {f"{UNTAUGHT} + cue target 1": {"success": 5.0}, f"{placed} + cue target 1": {"success": 9.0}},
+    }
+    # memory_vs_none has the plain row on 200 and the placed one on 400, and rows cue_target does not use
+    untaught = {
+        "200": {UNTAUGHT: {"success": 14.0}, "no memory": {"success": 4.0}},
+        "400": {placed: {"success": 8.0}},
+        "800": {UNTAUGHT: {"success": 1.0}},
+    }
+    rows, names = beside_untaught(taught, untaught)
+    assert names == [UNTAUGHT, f"{UNTAUGHT} + cue target 1", placed, f"{placed} + cue target 1"]
+    assert list(rows) == ["200", "400"]
+    assert list(rows["200"]) == [UNTAUGHT, f"{UNTAUGHT} + cue target 1"]
+    assert rows["400"] == {placed: {"success": 8.0}} | taught["400"]
+
+
 @pytest.mark.slow
 def test_the_cue_target_benchmark_finds_each_episodes_seed_trains_and_evaluates_the_plain_policy(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

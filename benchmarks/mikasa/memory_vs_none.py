@@ -74,7 +74,8 @@ WIDE_LLM = yaml.safe_dump(
 # name -> (memory_type, policy overrides). The others after the first two are not the authors' training:
 # entry gradients (memory_entry_gradient), a 4-head retrieval (the authors' block has one head), retrieval
 # queries and keys placed by token (memory_token_positions), and a wider LLM (llm_config), with its
-# no-memory twin, with entry gradients, and with the episode's first frame kept in the training banks.
+# no-memory twin, with entry gradients, with entry gradients and token positions, and with the episode's
+# first frame kept in the training banks.
 VARIANTS = {
     "memory": ("both", {}),
     "no memory": ("none", {}),
@@ -86,6 +87,16 @@ VARIANTS = {
     "memory + 4 heads + entry gradient + LLM 2 x 128": (
         "both",
         {"memory_num_heads": "4", "memory_entry_gradient": "true", "llm_config": WIDE_LLM},
+    ),
+    # with the retrieval placed by token: the read that carried the slot when trained on it (read_capacity)
+    "memory + 4 heads + entry gradient + LLM 2 x 128 + token positions": (
+        "both",
+        {
+            "memory_num_heads": "4",
+            "memory_entry_gradient": "true",
+            "llm_config": WIDE_LLM,
+            "memory_token_positions": "true",
+        },
     ),
     # memory_keep_first_frame: every training bank that reaches past the start holds step 0 (the cue
     # frame), as every inference bank does; without it only 6 of an episode's 30 samples do

@@ -21,10 +21,11 @@ but the choice stays at chance, retrieval or the action expert does not use what
 choice rises towards the told-the-mug bound (``told_slot``: 65-70%), the bottleneck was writing the cue.
 
 ``--more-episodes`` trains on more demonstrations, as ``memory_vs_none`` records and merges them (the
-labels are found part by part, from each part's first seed).
+labels are found part by part, from each part's first seed). ``--untaught`` adds the target to another of
+``memory_vs_none``'s memory variants, e.g. "... + token positions", whose read can keep where a token lies.
 
     python -m benchmarks.mikasa.cue_target [--cue-weight 1] [--steps 3000] [--threads N]
-        [--more-episodes 200 --record-processes 2]
+        [--more-episodes 200 --record-processes 2] [--untaught "memory + ... + token positions"]
         [--demonstrations outputs/mikasa_dart] [--output outputs/mikasa_cue_target]
 
 Needs ``make mikasa``. The untaught row on the same demonstrations, when ``memory_vs_none`` has it
@@ -47,6 +48,7 @@ from benchmarks.harness import load_checkpoint, policy_batch, study_parser
 from benchmarks.mikasa.memory_vs_none import (
     FAR_SEED,
     RECORD_SEED,
+    VARIANTS,
     Demonstrations,
     add_recording_arguments,
     demonstrations,
@@ -65,6 +67,7 @@ from .modeling_cue_target import CUE_STREAMS, MemoryVLACueTargetPolicy, plain_ch
 TASK = "ShellGameTouch-VLA-v0"
 CAMERA = "wrist"
 UNTAUGHT = "memory + 4 heads + entry gradient + LLM 2 x 128"  # memory_vs_none's row this one changes
+TAUGHT = " + cue target "  # between the untaught variant's name and the cue weight in a row's name
 # A recorded first frame against its own seed's reset differs by about 0.018 on average (in [0, 1]: the
 # video's compression), against another seed's by 0.05-0.06.
 SAME_FRAME = 0.035
@@ -149,6 +152,19 @@ def last_logged(logs: list[Path], metric: str) -> float | None:
     return float(values[-1]) if values else None
 
 
+def beside_untaught(taught: dict, untaught: dict) -> tuple[dict, list[str]]:
+    """The published table's rows (row -> variant -> result) and variant names in order: every row trained
+    here (one per recording and untaught variant in ``taught``), each taught variant after its untaught
+    twin where memory_vs_none's results (``untaught``) have one for the same row."""
+    names = list(dict.fromkeys(n for variants in taught.values() for n in variants))
+    names = list(dict.fromkeys(n for name in names for n in (name.split(TAUGHT)[0], name)))
+    rows = {
+        row: {n: untaught[row][n] for n in names if n in untaught.get(row, {})} | variants
+        for row, variants in taught.items()
+    }
+    return rows, names
+
+
 def main() -> None:
     parser = study_parser(str(Path(__file__).parent), __doc__, "outputs/mikasa_cue_target", 3000)
     parser.add_argument(
@@ -168,6 +184,12 @@ def main() -> None:
         "--held-out-episodes", type=int, default=120, help="cue frames on which the trained heads are scored"
     )
     parser.add_argument("--threads", type=int, default=None, help="torch threads of lerobot-train")
+    parser.add_argument(
+        "--untaught",
+        default=UNTAUGHT,
+        choices=[name for name, (memory_type, _) in VARIANTS.items() if memory_type != "none"],
+        help="memory_vs_none's variant that the cue target is added to",
+    )
     add_recording_arguments(parser)
     args = parser.parse_args()
     recordings = Study(args.demonstrations, args.results, "memory_vs_none")
@@ -178,7 +200,7 @@ def main() -> None:
     untaught_rows = json.loads(untaught_file.read_text()) if untaught_file.exists() else {}
     study = Study(args.output, args.results, "cue_target")
     labels_file = labels(study, recording)
-    name = f"{UNTAUGHT} + cue target {args.cue_weight:g}"
+    name = f"{args.untaught}{TAUGHT}{args.cue_weight:g}"
     overrides = {
         "image_key": f"{OBS_IMAGES}.{CAMERA}",
         "vision_lr": f"{args.vision_lr:g}",
@@ -186,7 +208,7 @@ def main() -> None:
         "cue_labels": str(labels_file.resolve()),
         "cue_weight": f"{args.cue_weight:g}",
     }
-    settings = variant_settings(UNTAUGHT, args.steps, args.threads, overrides)
+    settings = variant_settings(args.untaught, args.steps, args.threads, overrides)
 
     def run() -> dict:
         cli = [sys.executable, "-m", "benchmarks.mikasa.cue_target.lerobot_train"]
@@ -219,19 +241,12 @@ def main() -> None:
         return row
 
     taught = study.variant(key, name, run=run)
-    if UNTAUGHT not in untaught_rows.get(key, {}):
+    if args.untaught not in untaught_rows.get(key, {}):
         print(
-            f"(no untaught row {key!r} / {UNTAUGHT!r} in {untaught_file} to show beside it: python -m "
-            f"benchmarks.mikasa.memory_vs_none with the same demonstrations and --variants {UNTAUGHT!r})"
+            f"(no untaught row {key!r} / {args.untaught!r} in {untaught_file} to show beside it: python -m "
+            f"benchmarks.mikasa.memory_vs_none with the same demonstrations and --variants {args.untaught!r})"
         )
-    # every row trained here (one per recording), each after its untaught twin where there is one
-    rows = {
-        row: {UNTAUGHT: untaught_rows[row][UNTAUGHT]} | variants
-        if UNTAUGHT in untaught_rows.get(row, {})
-        else variants
-        for row, variants in study.results.items()
-    }
-    names = [UNTAUGHT, *dict.fromkeys(n for variants in study.results.values() for n in variants)]
+    rows, names = beside_untaught(study.results, untaught_rows)
     study.publish(table(rows, recordings.results.get("experts", {}), names=names))
     accuracy = {stream: taught[f"cue accuracy, {stream}, last log window"] for stream in CUE_STREAMS}
     print(f"the cue heads, last log window: accuracy {accuracy}, loss {taught['cue loss, last log window']}")
