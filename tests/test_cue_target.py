@@ -76,6 +76,29 @@ def test_the_cue_target_adds_the_cross_entropy_of_the_cue_frames_to_memoryvlas_l
     assert policy.model.cognition.llm.get_input_embeddings().weight.grad.abs().sum() > 0
 
 
+def test_the_heads_alone_train_for_the_warmup_steps_then_the_action_loss_joins(labels):
+    torch.manual_seed(0)
+    policy = MemoryVLACueTargetPolicy(cue_config(labels, cue_warmup_steps=2), load_pretrained_weights=False)
+    batch = cue_batch(policy)
+    noise = window_noise(policy, 2, len(policy.config.supervised_positions))
+    noise = dict(noise=noise["noise"], timesteps=noise["timesteps"], drop=noise["drop"])
+    policy.eval()
+    with torch.no_grad():  # evaluation calls neither count nor warm up
+        joint, _ = policy.forward(batch, **noise)
+    policy.train()
+    alone, info = policy.forward(batch, **noise)
+    assert info["heads_alone"] == 1.0 and "memory_frames" not in info  # the action loss was not computed
+    assert alone.item() == pytest.approx(0.5 * info["cue_loss"], rel=1e-5)
+    alone.backward()
+    assert policy.cue_heads["cognitive"].weight.grad.abs().sum() > 0
+    assert all(w.grad is None for w in policy.model.action_expert.parameters())
+    per_sample, _ = policy.forward(batch, reduction="none", **noise)  # the second warm-up step
+    assert per_sample.shape == (2,) and torch.allclose(per_sample, alone.detach())
+    after, info = policy.forward(batch, **noise)  # the third: the action loss has joined
+    assert info["heads_alone"] == 0.0 and after.item() == pytest.approx(joint.item(), rel=1e-4)
+    assert after.item() > alone.item()
+
+
 def test_a_cue_target_checkpoint_without_its_head_is_a_plain_memoryvla_one(labels, tmp_path):
     assert get_policy_class(CUE_TARGET_TYPE) is MemoryVLACueTargetPolicy  # lerobot finds it by its name
     torch.manual_seed(0)
@@ -102,6 +125,8 @@ def test_the_cue_target_config_and_labels_are_checked(labels, tmp_path):
         cue_config(labels, augment_images=True)
     with pytest.raises(ValueError, match="memory_type='none'"):
         cue_config(labels, memory_type="none")
+    with pytest.raises(ValueError, match="cue_warmup_steps must be >= 0; got -1"):
+        cue_config(labels, cue_warmup_steps=-1)
     short = tmp_path / "short.json"
     short.write_text(json.dumps({"slots": [0, 1], "cue_steps": [1]}))
     with pytest.raises(ValueError, match="2 slots but 1 cue_steps"):

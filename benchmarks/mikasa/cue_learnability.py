@@ -12,20 +12,27 @@ Frames: ``--episodes`` resets from seed 10000 (neither the demonstrations' seeds
 ``cue_probe``'s), both cameras; the first 2/3 train, the rest are held out. Each probe trains with the
 optimizer lerobot-train builds for the policy (AdamW, the policy's parameter groups: ``vision_lr`` for the
 vision backbones, the lr for the rest and the heads, gradient clip 1.0), batch 16, and prints the held-out
-accuracy every ``--every`` steps (chance 33%).
+accuracy every ``--every`` steps (chance 33%). ``--seeds`` trains each probe once per seed (the
+initialisation and the batches' draw): how reliably, not only whether, the token learns the slot.
+``--train-on`` trains on a recording's first frames instead (as the policy sees them: decoded from its
+videos; with ``--live`` the same scenes rendered again at their seeds), labelled by ``cue_target``'s label
+file, and holds out the last third of the resets as before.
 
-    python -m benchmarks.mikasa.cue_learnability [--probes "top p16 lr 0.001,..."] [--steps 800]
+    python -m benchmarks.mikasa.cue_learnability [--probes "top p16 lr 0.001,..."] [--steps 800] [--seeds 0]
+        [--train-on outputs/mikasa_dart/data_... --labels outputs/mikasa_cue_target/cue_labels_....json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import OBS_IMAGES, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor, nn
 
@@ -40,6 +47,7 @@ from lerobot_policy_memoryvla.processor_memoryvla import make_memoryvla_pre_post
 TASK = "ShellGameTouch-VLA-v0"
 FIRST_SEED = 10_000
 BATCH = 16
+CAMERAS = ("top", "wrist")
 
 
 @dataclass(frozen=True)
@@ -93,13 +101,13 @@ PROBES = [
 ]
 
 
-def cue_frames(episodes: int) -> tuple[dict[str, torch.Tensor], torch.Tensor, str]:
-    """The first frame of ``episodes`` episodes from ``FIRST_SEED``: camera -> [N, 3, 128, 128] in [0, 1],
-    the ball's slot [N], and the task's instruction."""
+def cue_frames(seeds) -> tuple[dict[str, torch.Tensor], torch.Tensor, str]:
+    """The first frame of the episode of each of ``seeds``: camera -> [N, 3, 128, 128] in [0, 1], the
+    ball's slot [N], and the task's instruction."""
     env = make_mikasa_env(TASK, wrist_camera=True)
-    frames: dict[str, list] = {"top": [], "wrist": []}
+    frames: dict[str, list] = {camera: [] for camera in CAMERAS}
     slots = []
-    for seed in range(FIRST_SEED, FIRST_SEED + episodes):
+    for seed in seeds:
         observation, _ = env.reset(seed=seed)
         for camera, images in frames.items():
             images.append(torch.from_numpy(observation["pixels"][camera]).permute(2, 0, 1))
@@ -110,10 +118,37 @@ def cue_frames(episodes: int) -> tuple[dict[str, torch.Tensor], torch.Tensor, st
     return images, torch.tensor(slots), instruction
 
 
-def train_probe(probe: Probe, images: Tensor, slots: Tensor, instruction: str, steps: int, every: int):
-    """Held-out accuracy of the perceptual-token and cognitive-token heads every ``every`` steps."""
+def recorded_cue_frames(recording: Path, labels: Path, live: bool) -> tuple[dict[str, Tensor], Tensor]:
+    """Each recorded episode's first frame (camera -> [E, 3, H, W] in [0, 1]) and its slot [E], from
+    ``labels`` (``cue_target``'s file, by episode index): decoded from the dataset's videos, or with
+    ``live`` rendered again by a reset at the episode's seed (the same scene, not through the video)."""
+    dataset = LeRobotDataset(f"local/{recording.name}", root=recording)
+    starts = [int(i) for i in dataset.meta.episodes["dataset_from_index"]]
+    labelled = json.loads(labels.read_text())
+    if len(labelled["slots"]) != len(starts):
+        raise ValueError(f"{labels} labels {len(labelled['slots'])} episodes; {recording} has {len(starts)}")
+    if live:
+        images, _, _ = cue_frames(labelled["seeds"])
+    else:
+        frames = [dataset[i] for i in starts]
+        images = {c: torch.stack([f[f"{OBS_IMAGES}.{c}"] for f in frames]) for c in CAMERAS}
+    return images, torch.tensor(labelled["slots"])
+
+
+def train_probe(
+    probe: Probe,
+    images: Tensor,
+    slots: Tensor,
+    instruction: str,
+    steps: int,
+    every: int,
+    seed: int,
+    n_train: int,
+):
+    """Held-out accuracy of the perceptual-token and cognitive-token heads every ``every`` steps, from
+    ``seed``'s initialisation and batches: trained on the first ``n_train`` frames, held out on the rest."""
     config = probe.config()
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     policy = MemoryVLAPolicy(config, load_pretrained_weights=False)
     cognition = policy.model.cognition
     pre, _ = make_memoryvla_pre_post_processors(config)
@@ -127,7 +162,6 @@ def train_probe(probe: Probe, images: Tensor, slots: Tensor, instruction: str, s
     )
     groups = policy.get_optim_params() + [{"params": list(heads.parameters())}]
     optimizer = torch.optim.AdamW(groups, lr=config.optimizer_lr, weight_decay=config.optimizer_weight_decay)
-    n_train = 2 * len(slots) // 3
 
     def logits(x: Tensor) -> dict[str, Tensor]:
         p, c = cognition(x, tokens.expand(len(x), -1), mask.expand(len(x), -1))  # [B, N_p, d_p], [B, 1, d_c]
@@ -146,7 +180,7 @@ def train_probe(probe: Probe, images: Tensor, slots: Tensor, instruction: str, s
             for name in heads
         }
 
-    generator = torch.Generator().manual_seed(0)
+    generator = torch.Generator().manual_seed(seed)
     curve, start = [], time.perf_counter()
     for step in range(1, steps + 1):
         rows = torch.randint(0, n_train, (BATCH,), generator=generator)
@@ -157,8 +191,13 @@ def train_probe(probe: Probe, images: Tensor, slots: Tensor, instruction: str, s
         optimizer.step()
         if step % every == 0:
             curve.append({"step": step, **held_out()})
-            print(f"  {probe.name}, step {step}: {curve[-1]}", flush=True)
-    return {"probe": probe.name, "s_per_step": (time.perf_counter() - start) / steps, "curve": curve}
+            print(f"  {probe.name}, seed {seed}, step {step}: {curve[-1]}", flush=True)
+    return {
+        "probe": probe.name,
+        "seed": seed,
+        "s_per_step": (time.perf_counter() - start) / steps,
+        "curve": curve,
+    }
 
 
 def main() -> None:
@@ -168,31 +207,54 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=600)
     parser.add_argument("--steps", type=int, default=800)
     parser.add_argument("--every", type=int, default=200)
+    parser.add_argument("--seeds", default="0", help="comma-separated seeds; each probe trains once per seed")
     parser.add_argument(
         "--probes", default=None, help=f"comma-separated names, of {[p.name for p in PROBES]}; default: all"
+    )
+    parser.add_argument("--train-on", type=Path, default=None, help="a recording whose first frames train")
+    parser.add_argument("--labels", type=Path, default=None, help="--train-on's label file (cue_target's)")
+    parser.add_argument(
+        "--live", action="store_true", help="--train-on's scenes rendered again at their seeds, not decoded"
     )
     parser.add_argument("--json", type=Path, default=results_path(__file__), help="where the curves go")
     args = parser.parse_args()
     chosen = PROBES if args.probes is None else [p for p in PROBES if p.name in args.probes.split(",")]
     if args.probes is not None and len(chosen) != len(args.probes.split(",")):
         raise ValueError(f"--probes {args.probes!r}: each must be one of {[p.name for p in PROBES]}")
-    images, slots, instruction = cue_frames(args.episodes)
+    images, slots, instruction = cue_frames(range(FIRST_SEED, FIRST_SEED + args.episodes))
     print(f"{TASK}: {args.episodes} cue frames from seed {FIRST_SEED}, slots {slots.bincount().tolist()}")
-    rows = [train_probe(p, images[p.camera], slots, instruction, args.steps, args.every) for p in chosen]
-    print("| probe | s per step | " + " | ".join(f"step {c['step']}" for c in rows[0]["curve"]) + " |")
-    print("|---|---|" + "---|" * len(rows[0]["curve"]))
+    n_train = 2 * len(slots) // 3
+    if args.train_on is not None:
+        if args.labels is None:
+            raise ValueError("--train-on needs --labels (cue_target's label file of that recording)")
+        recorded, recorded_slots = recorded_cue_frames(args.train_on, args.labels, args.live)
+        images = {c: torch.cat([recorded[c], x[n_train:]]) for c, x in images.items()}
+        slots, n_train = torch.cat([recorded_slots, slots[n_train:]]), len(recorded_slots)
+        print(
+            f"training on {n_train} first frames of {args.train_on}{', rendered again' if args.live else ''}"
+        )
+    seeds = [int(seed) for seed in args.seeds.split(",")]
+    rows = [
+        train_probe(p, images[p.camera], slots, instruction, args.steps, args.every, seed, n_train)
+        for p in chosen
+        for seed in seeds
+    ]
+    print("| probe | seed | s per step | " + " | ".join(f"step {c['step']}" for c in rows[0]["curve"]) + " |")
+    print("|---|---|---|" + "---|" * len(rows[0]["curve"]))
     for row in rows:
         cells = " | ".join(
             f"{c['perceptual tokens']:.0f}% / {c['cognitive token']:.0f}%" for c in row["curve"]
         )
-        print(f"| {row['probe']} | {row['s_per_step']:.2f} | {cells} |")
+        print(f"| {row['probe']} | {row['seed']} | {row['s_per_step']:.2f} | {cells} |")
     write_results(
         args.json,
         {
             "task": TASK,
             "episodes": args.episodes,
             "first_seed": FIRST_SEED,
-            "held_out": len(slots) - 2 * len(slots) // 3,
+            "held_out": len(slots) - n_train,
+            "trained_on": None if args.train_on is None else str(args.train_on),
+            "rendered_again": args.live,
             "rows": rows,
         },
     )

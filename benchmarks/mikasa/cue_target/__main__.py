@@ -23,8 +23,11 @@ choice rises towards the told-the-mug bound (``told_slot``: 65-70%), the bottlen
 ``--more-episodes`` trains on more demonstrations, as ``memory_vs_none`` records and merges them (the
 labels are found part by part, from each part's first seed). ``--untaught`` adds the target to another of
 ``memory_vs_none``'s memory variants, e.g. "... + token positions", whose read can keep where a token lies.
+``--cue-warmup-steps`` trains the heads (and the VLM under them) alone for the first steps of ``--steps``,
+so that the cue frames' tokens hold the slot before the action loss joins.
 
-    python -m benchmarks.mikasa.cue_target [--cue-weight 1] [--steps 3000] [--threads N]
+    python -m benchmarks.mikasa.cue_target [--cue-weight 1] [--cue-warmup-steps 0] [--steps 3000] [--seed 1000]
+        [--threads N]
         [--more-episodes 200 --record-processes 2] [--untaught "memory + ... + token positions"]
         [--demonstrations outputs/mikasa_dart] [--output outputs/mikasa_cue_target]
 
@@ -38,6 +41,7 @@ from __future__ import annotations
 import json
 import re
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -48,6 +52,7 @@ from benchmarks.harness import load_checkpoint, policy_batch, study_parser
 from benchmarks.mikasa.memory_vs_none import (
     FAR_SEED,
     RECORD_SEED,
+    SETTINGS,
     VARIANTS,
     Demonstrations,
     add_recording_arguments,
@@ -176,6 +181,12 @@ def main() -> None:
     parser.add_argument(
         "--cue-weight", type=float, default=1.0, help="the weight of the heads' cross-entropies"
     )
+    parser.add_argument(
+        "--cue-warmup-steps",
+        type=int,
+        default=0,
+        help="first steps (of --steps) on which the heads' cross-entropies are the whole loss",
+    )
     parser.add_argument("--vision-lr", type=float, default=1e-4)
     parser.add_argument(
         "--far-seed-episodes", type=int, default=50, help=f"also evaluate from seed {FAR_SEED:,}; 0 = skip"
@@ -184,6 +195,12 @@ def main() -> None:
         "--held-out-episodes", type=int, default=120, help="cue frames on which the trained heads are scored"
     )
     parser.add_argument("--threads", type=int, default=None, help="torch threads of lerobot-train")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=SETTINGS.seed,
+        help="lerobot-train's seed (the initialisation and the batches' draw); rows at another are named so",
+    )
     parser.add_argument(
         "--untaught",
         default=UNTAUGHT,
@@ -201,14 +218,17 @@ def main() -> None:
     study = Study(args.output, args.results, "cue_target")
     labels_file = labels(study, recording)
     name = f"{args.untaught}{TAUGHT}{args.cue_weight:g}"
+    name += f" + heads alone {args.cue_warmup_steps}" if args.cue_warmup_steps else ""
+    name += f" + seed {args.seed}" if args.seed != SETTINGS.seed else ""
     overrides = {
         "image_key": f"{OBS_IMAGES}.{CAMERA}",
         "vision_lr": f"{args.vision_lr:g}",
         "type": CUE_TARGET_TYPE,
         "cue_labels": str(labels_file.resolve()),
         "cue_weight": f"{args.cue_weight:g}",
+        "cue_warmup_steps": str(args.cue_warmup_steps),
     }
-    settings = variant_settings(args.untaught, args.steps, args.threads, overrides)
+    settings = replace(variant_settings(args.untaught, args.steps, args.threads, overrides), seed=args.seed)
 
     def run() -> dict:
         cli = [sys.executable, "-m", "benchmarks.mikasa.cue_target.lerobot_train"]
@@ -228,6 +248,7 @@ def main() -> None:
         row |= {
             "train_steps": settings.steps,
             "cue_weight": args.cue_weight,
+            "cue_warmup_steps": args.cue_warmup_steps,
             "cue loss, last log window": last_logged(logs, "cue_loss"),
             **{
                 f"cue accuracy, {stream}, last log window": last_logged(logs, f"cue_accuracy_{stream}")

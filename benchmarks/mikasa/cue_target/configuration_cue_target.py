@@ -27,10 +27,14 @@ class MemoryVLACueTargetConfig(MemoryVLAConfig):
         cue_labels: a JSON file of the training dataset's episodes, by episode index: "slots" (the right
             candidate's index) and "cue_steps" (how many first frames show the cue).
         cue_weight: the weight of the heads' cross-entropies (summed) against the action loss.
+        cue_warmup_steps: training steps at the start on which the heads' cross-entropies are the whole
+            loss; the action loss joins after them (0: from the first step). Counted from the policy's
+            construction, so a resumed run warms up again.
     """
 
     cue_labels: str | None = None
     cue_weight: float = 1.0
+    cue_warmup_steps: int = 0
 
     def __post_init__(self):
         super().__post_init__()
@@ -38,6 +42,8 @@ class MemoryVLACueTargetConfig(MemoryVLAConfig):
             raise ValueError(f"--policy.type={CUE_TARGET_TYPE} needs --policy.cue_labels (a JSON file)")
         if self.cue_weight <= 0:
             raise ValueError(f"cue_weight must be > 0; got {self.cue_weight}")
+        if self.cue_warmup_steps < 0:
+            raise ValueError(f"cue_warmup_steps must be >= 0; got {self.cue_warmup_steps}")
         if self.memory_type == "none":
             raise ValueError("memory_type='none' has no bank whose entries the cue target could teach")
         # the loss re-encodes the cue frames from the batch: an augmented window would differ from them

@@ -53,24 +53,39 @@ class MemoryVLACueTargetPolicy(MemoryVLAPolicy):
                 for stream, width in zip(CUE_STREAMS, widths, strict=True)
             }
         )
+        # training forward calls so far: lerobot-train makes one per step (not saved, so a resumed run
+        # would warm up again)
+        self.training_calls = 0
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean", **noise) -> tuple[Tensor, dict]:
         """MemoryVLA's loss plus ``cue_weight`` x the heads' cross-entropies (summed) over the batch's cue
         frames (burn-in frames included: they are encoded again here, with gradients), added to every
-        sample's loss."""
-        loss, info = super().forward(batch, reduction, **noise)
+        sample's loss. For the first ``cue_warmup_steps`` training calls the loss is the heads' term alone
+        (per sample: the same term for each), and the action loss is not computed."""
         episode = batch["episode_index"].reshape(-1).long()  # [B]
         if int(episode.max()) >= len(self._cue_labels):
             raise IndexError(
                 f"episode_index {int(episode.max())} is past the {len(self._cue_labels)} episodes of "
                 f"{self.config.cue_labels}"
             )
+        heads_alone = self.training and self.training_calls < self.config.cue_warmup_steps
+        self.training_calls += self.training
+        if heads_alone:
+            loss = torch.zeros(
+                len(episode) if reduction == "none" else (), device=episode.device
+            )  # [B] or []
+            info = {}
+        else:
+            loss, info = super().forward(batch, reduction, **noise)
+        info["heads_alone"] = float(heads_alone)
         windows = self.training_windows(batch)  # the same windows: no augmentation (the config checks it)
         frame = (windows.timesteps * self.config.memory_stride).round().long()  # [B, F] index in the episode
         slot, cue_steps = self._cue_labels[episode].unbind(1)  # [B], [B]
         rows, cols = (windows.valid & (frame < cue_steps[:, None])).nonzero(as_tuple=True)  # [K], [K]
         info["cue_frames"] = rows.numel()
         if not rows.numel():
+            if heads_alone:  # no cue frame to learn from, but lerobot-train backpropagates the loss
+                loss = loss + 0 * sum(w.sum() for w in self.cue_heads.parameters())
             return loss, info
         tokens, mask = self._prompt(batch)  # [B, S] each
         p, c = self.model.cognition(
