@@ -126,7 +126,7 @@ demo: $(STAMP)
 	$(VENV)/bin/python examples/memory_demo.py
 
 test: $(STAMP) $(LIBERO_STAMP) $(MIKASA_STAMP)
-	$(VENV)/bin/python -m pytest tests
+	$(VENV)/bin/python -m pytest tests --durations=15
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check lerobot_policy_memoryvla tests examples benchmarks
