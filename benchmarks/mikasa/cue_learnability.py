@@ -221,15 +221,16 @@ def main() -> None:
     chosen = PROBES if args.probes is None else [p for p in PROBES if p.name in args.probes.split(",")]
     if args.probes is not None and len(chosen) != len(args.probes.split(",")):
         raise ValueError(f"--probes {args.probes!r}: each must be one of {[p.name for p in PROBES]}")
-    images, slots, instruction = cue_frames(range(FIRST_SEED, FIRST_SEED + args.episodes))
-    print(f"{TASK}: {args.episodes} cue frames from seed {FIRST_SEED}, slots {slots.bincount().tolist()}")
-    n_train = 2 * len(slots) // 3
+    if args.train_on is not None and args.labels is None:
+        raise ValueError("--train-on needs --labels (cue_target's label file of that recording)")
+    n_train = 2 * args.episodes // 3
+    first = FIRST_SEED + (n_train if args.train_on is not None else 0)  # --train-on: only the held-out resets
+    images, slots, instruction = cue_frames(range(first, FIRST_SEED + args.episodes))
+    print(f"{TASK}: {len(slots)} cue frames from seed {first}, slots {slots.bincount().tolist()}")
     if args.train_on is not None:
-        if args.labels is None:
-            raise ValueError("--train-on needs --labels (cue_target's label file of that recording)")
         recorded, recorded_slots = recorded_cue_frames(args.train_on, args.labels, args.live)
-        images = {c: torch.cat([recorded[c], x[n_train:]]) for c, x in images.items()}
-        slots, n_train = torch.cat([recorded_slots, slots[n_train:]]), len(recorded_slots)
+        images = {c: torch.cat([recorded[c], x]) for c, x in images.items()}
+        slots, n_train = torch.cat([recorded_slots, slots]), len(recorded_slots)
         print(
             f"training on {n_train} first frames of {args.train_on}{', rendered again' if args.live else ''}"
         )
