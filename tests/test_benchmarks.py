@@ -305,6 +305,49 @@ def test_the_mikasa_benchmark_evaluates_with_the_failure_breakdown(tmp_path):
     assert (tmp_path / "results" / "memory_vs_none.png").stat().st_size > 0
 
 
+def test_the_cue_learnability_probe_scores_held_out_frames_and_the_cognitive_tokens_spread():
+    import torch
+
+    from benchmarks.mikasa.cue_learnability import PROBES, train_probe
+
+    images = torch.rand(6, 3, 128, 128)  # 4 train, 2 held out
+    slots = torch.tensor([0, 1, 2, 0, 1, 2])
+    row = train_probe(
+        PROBES[-1], images, slots, "Touch the cup.", steps=2, every=1, seed=0, n_train=4, batch=3
+    )
+    assert row["probe"] == "wrist p16 lr 0.001 vision 0.0001 llm 2x128 llm lr 0.0001"
+    assert PROBES[-1].config().llm_lr == 1e-4 and PROBES[-1].config().vision_lr == 1e-4
+    assert row["batch"] == 3 and [c["step"] for c in row["curve"]] == [1, 2]
+    for point in row["curve"]:  # 2 held-out frames: 0, 1 or 2 right
+        assert {point["perceptual tokens"], point["cognitive token"]} <= {0.0, 50.0, 100.0}
+    # the token differs between two random images, and by far less than its own size
+    assert 0 < row["cognitive spread at init"] < 100 and row["curve"][-1]["cognitive spread"] > 0
+
+
+def test_a_recording_is_told_each_episodes_answer_from_its_labels_once(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from benchmarks.mikasa.told_slot import told, told_recording
+    from helpers import write_dataset
+
+    write_dataset(tmp_path / "recording", episodes=3, length=4)
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps({"seeds": [0, 1, 5], "slots": [2, 0, 2], "cue_steps": [1, 3, 5]}))
+    target = told_recording(tmp_path / "recording", labels, tmp_path / "told")
+    told_data = LeRobotDataset("local/told", root=target)
+    starts = [int(i) for i in told_data.meta.episodes["dataset_from_index"]]
+    assert [told_data[i + 3]["task"] for i in starts] == [told(2), told(0), told(2)]  # each episode's answer
+    assert sorted(told_data.meta.tasks.index) == sorted({told(0), told(2)})
+    original = LeRobotDataset("local/recording", root=tmp_path / "recording")
+    assert original[0]["task"] == "Put the block in bowl 0"  # the recording itself is left as it was
+    labels.write_text(json.dumps({"slots": [1, 1, 1]}))
+    assert told_recording(tmp_path / "recording", labels, target) == target  # written once: not redone
+    assert LeRobotDataset("local/told", root=target)[0]["task"] == told(2)
+    labels.write_text(json.dumps({"slots": [1, 1]}))
+    with pytest.raises(ValueError, match="labels 2 episodes; .* has 3"):
+        told_recording(tmp_path / "recording", labels, tmp_path / "told again")
+
+
 @pytest.mark.slow
 def test_the_told_slot_benchmark_names_the_mug_over_the_ball_in_its_data_and_its_rollouts(tmp_path):
     import torch

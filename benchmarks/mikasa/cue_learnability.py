@@ -11,14 +11,16 @@ episode's first frame (step 0: the ball alone, no mugs). The slot is a coarse ta
 Frames: ``--episodes`` resets from seed 10000 (neither the demonstrations' seeds, nor the evaluation's, nor
 ``cue_probe``'s), both cameras; the first 2/3 train, the rest are held out. Each probe trains with the
 optimizer lerobot-train builds for the policy (AdamW, the policy's parameter groups: ``vision_lr`` for the
-vision backbones, the lr for the rest and the heads, gradient clip 1.0), batch 16, and prints the held-out
-accuracy every ``--every`` steps (chance 33%). ``--seeds`` trains each probe once per seed (the
-initialisation and the batches' draw): how reliably, not only whether, the token learns the slot.
+vision backbones, the lr for the rest and the heads, gradient clip 1.0), ``--batch`` frames a step (16),
+and prints every ``--every`` steps the held-out accuracy (chance 33%) and the cognitive token's spread over
+the held-out frames (the norm of its std across them over the norm of their mean, in %: how much it
+depends on the image at all). ``--seeds`` trains each probe once per seed (the initialisation and the
+batches' draw): how reliably, not only whether, the token learns the slot.
 ``--train-on`` trains on a recording's first frames instead (as the policy sees them: decoded from its
 videos; with ``--live`` the same scenes rendered again at their seeds), labelled by ``cue_target``'s label
 file, and holds out the last third of the resets as before.
 
-    python -m benchmarks.mikasa.cue_learnability [--probes "top p16 lr 0.001,..."] [--steps 800] [--seeds 0]
+    python -m benchmarks.mikasa.cue_learnability [--probes "top p16 lr 0.001,..."] [--steps 800] [--seeds 0] [--batch 16]
         [--train-on outputs/mikasa_dart/data_... --labels outputs/mikasa_cue_target/cue_labels_....json]
 """
 
@@ -46,26 +48,27 @@ from lerobot_policy_memoryvla.processor_memoryvla import make_memoryvla_pre_post
 
 TASK = "ShellGameTouch-VLA-v0"
 FIRST_SEED = 10_000
-BATCH = 16
 CAMERAS = ("top", "wrist")
 
 
 @dataclass(frozen=True)
 class Probe:
     """One training of the VLM on the cue frames: the camera, the ViTs' patch size, the lr of everything
-    but the vision backbones, theirs (None: the lr), and the LLM's layers and width (None: the preset's
-    2 x 64; ``resized_llama``)."""
+    but the vision backbones, theirs (None: the lr), the LLM's layers and width (None: the preset's
+    2 x 64; ``resized_llama``), and the LLM's own lr (None: the lr)."""
 
     camera: str
     patch: int
     lr: float
     vision_lr: float | None = None
     llm: tuple[int, int] | None = None
+    llm_lr: float | None = None
 
     @property
     def name(self) -> str:
         vision = "" if self.vision_lr is None else f" vision {self.vision_lr:g}"
         llm = "" if self.llm is None else f" llm {self.llm[0]}x{self.llm[1]}"
+        llm += "" if self.llm_lr is None else f" llm lr {self.llm_lr:g}"
         return f"{self.camera} p{self.patch} lr {self.lr:g}{vision}{llm}"
 
     def llm_config(self) -> dict:
@@ -82,13 +85,15 @@ class Probe:
             siglip_kwargs={**PRESETS["cpu"]["siglip_kwargs"], **vit},
             optimizer_lr=self.lr,
             vision_lr=self.vision_lr,
+            llm_lr=self.llm_lr,
             llm_config=self.llm_config(),
         )
 
 
 # The memory_vs_none rows' setting (lr 1e-3 everywhere), the same with the vision backbones at 1e-4, that
 # at the paper's token count (8 px patches: a 16 x 16 grid), the hand camera's two settings, and the
-# second of them with a deeper, a wider and a deeper and wider LLM (does its EOS state then hold the cue?).
+# second of them with a deeper, a wider and a deeper and wider LLM (does its EOS state then hold the cue?),
+# and the wider one with the LLM at the backbones' lr (does its EOS state still collapse to a constant?).
 PROBES = [
     Probe("top", 16, 1e-3),
     Probe("top", 16, 1e-3, 1e-4),
@@ -98,6 +103,7 @@ PROBES = [
     Probe("wrist", 16, 1e-3, 1e-4, llm=(4, 64)),
     Probe("wrist", 16, 1e-3, 1e-4, llm=(2, 128)),
     Probe("wrist", 16, 1e-3, 1e-4, llm=(4, 128)),
+    Probe("wrist", 16, 1e-3, 1e-4, llm=(2, 128), llm_lr=1e-4),
 ]
 
 
@@ -144,9 +150,11 @@ def train_probe(
     every: int,
     seed: int,
     n_train: int,
+    batch: int,
 ):
     """Held-out accuracy of the perceptual-token and cognitive-token heads every ``every`` steps, from
-    ``seed``'s initialisation and batches: trained on the first ``n_train`` frames, held out on the rest."""
+    ``seed``'s initialisation and batches of ``batch`` frames: trained on the first ``n_train`` frames,
+    held out on the rest."""
     config = probe.config()
     torch.manual_seed(seed)
     policy = MemoryVLAPolicy(config, load_pretrained_weights=False)
@@ -163,28 +171,36 @@ def train_probe(
     groups = policy.get_optim_params() + [{"params": list(heads.parameters())}]
     optimizer = torch.optim.AdamW(groups, lr=config.optimizer_lr, weight_decay=config.optimizer_weight_decay)
 
-    def logits(x: Tensor) -> dict[str, Tensor]:
+    def encode(x: Tensor) -> tuple[dict[str, Tensor], Tensor]:
+        """Each head's logits [B, 3] and the cognitive token [B, d_c] of the frames x."""
         p, c = cognition(x, tokens.expand(len(x), -1), mask.expand(len(x), -1))  # [B, N_p, d_p], [B, 1, d_c]
-        return {
+        logits = {
             "perceptual tokens": heads["perceptual tokens"](p.flatten(1)),
             "cognitive token": heads["cognitive token"](c[:, 0]),
         }
+        return logits, c[:, 0]
 
     def held_out() -> dict[str, float]:
+        """Each head's accuracy on the held-out frames, and how much the cognitive token varies across
+        them: the norm of its per-dimension std over the norm of its mean, in %."""
         policy.eval()
         with torch.no_grad():
-            out = [logits(images[i : i + 50]) for i in range(n_train, len(slots), 50)]
+            out = [encode(images[i : i + 50]) for i in range(n_train, len(slots), 50)]
         policy.train()
-        return {
-            name: 100 * float((torch.cat([o[name] for o in out]).argmax(1) == slots[n_train:]).float().mean())
+        c = torch.cat([token for _, token in out])  # [N_held_out, d_c]
+        accuracy = {
+            name: 100
+            * float((torch.cat([o[name] for o, _ in out]).argmax(1) == slots[n_train:]).float().mean())
             for name in heads
         }
+        return {**accuracy, "cognitive spread": 100 * float(c.std(0).norm() / c.mean(0).norm())}
 
+    at_init = held_out()["cognitive spread"]
     generator = torch.Generator().manual_seed(seed)
     curve, start = [], time.perf_counter()
     for step in range(1, steps + 1):
-        rows = torch.randint(0, n_train, (BATCH,), generator=generator)
-        loss = sum(F.cross_entropy(out, slots[rows]) for out in logits(images[rows]).values())
+        rows = torch.randint(0, n_train, (batch,), generator=generator)
+        loss = sum(F.cross_entropy(out, slots[rows]) for out in encode(images[rows])[0].values())
         optimizer.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_([p for g in groups for p in g["params"]], config.optimizer_grad_clip_norm)
@@ -195,6 +211,8 @@ def train_probe(
     return {
         "probe": probe.name,
         "seed": seed,
+        "batch": batch,
+        "cognitive spread at init": at_init,
         "s_per_step": (time.perf_counter() - start) / steps,
         "curve": curve,
     }
@@ -207,6 +225,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=600)
     parser.add_argument("--steps", type=int, default=800)
     parser.add_argument("--every", type=int, default=200)
+    parser.add_argument("--batch", type=int, default=16, help="frames per training step")
     parser.add_argument("--seeds", default="0", help="comma-separated seeds; each probe trains once per seed")
     parser.add_argument(
         "--probes", default=None, help=f"comma-separated names, of {[p.name for p in PROBES]}; default: all"
@@ -236,15 +255,19 @@ def main() -> None:
         )
     seeds = [int(seed) for seed in args.seeds.split(",")]
     rows = [
-        train_probe(p, images[p.camera], slots, instruction, args.steps, args.every, seed, n_train)
+        train_probe(
+            p, images[p.camera], slots, instruction, args.steps, args.every, seed, n_train, args.batch
+        )
         for p in chosen
         for seed in seeds
     ]
+    print("held-out accuracy, perceptual / cognitive (the cognitive token's spread):")
     print("| probe | seed | s per step | " + " | ".join(f"step {c['step']}" for c in rows[0]["curve"]) + " |")
     print("|---|---|---|" + "---|" * len(rows[0]["curve"]))
     for row in rows:
         cells = " | ".join(
-            f"{c['perceptual tokens']:.0f}% / {c['cognitive token']:.0f}%" for c in row["curve"]
+            f"{c['perceptual tokens']:.0f}% / {c['cognitive token']:.0f}% ({c['cognitive spread']:.1f}%)"
+            for c in row["curve"]
         )
         print(f"| {row['probe']} | {row['seed']} | {row['s_per_step']:.2f} | {cells} |")
     write_results(

@@ -19,6 +19,11 @@ do the first call's actions head for it?
 
     python -m benchmarks.mikasa.told_slot [--variants "no memory,memory"] [--camera wrist] [--vision-lr 1e-4]
         [--steps 3000] [--eval-episodes 100] [--far-seed-episodes 50] [--output outputs/mikasa_told]
+        [--told-from outputs/mikasa_dart/data_... --labels outputs/mikasa_cue_target/cue_labels_....json]
+
+``--told-from`` takes the demonstrations instead from a recording of ``memory_vs_none``'s (the same expert,
+noise and cameras; e.g. its merge of 400) and tells each episode its answer from ``cue_target``'s label file
+of it, rather than recording them again.
 
 Needs ``make mikasa``. Not part of CI: about 25 min of recording, 45-60 of training (one thread) and about
 10 per 100 evaluation episodes on a 2-core CPU. A dataset, checkpoint or rollout already in ``--output`` is
@@ -29,6 +34,7 @@ reused; for a result not yet there, a checkpoint trained for fewer than ``--step
 from __future__ import annotations
 
 import json
+import shutil
 from collections import Counter
 from dataclasses import dataclass
 from itertools import combinations
@@ -37,6 +43,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from lerobot.datasets.dataset_tools import modify_tasks
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import OBS_IMAGES
 
 from benchmarks.harness import load_checkpoint, play_episode, policy_batch, study_parser
@@ -92,6 +100,26 @@ class ToldSlotMikasaEnv(MikasaEnv):
 
     def make_env(self, task: str) -> ToldTheSlot:
         return ToldTheSlot(super().make_env(task))
+
+
+def told_recording(recording: Path, labels: Path, target: Path) -> Path:
+    """``recording`` (expert demonstrations of TASK) copied to ``target``, each episode's instruction replaced
+    by its answer, the right mug by episode index from ``labels`` (``cue_target``'s label file of it).
+    Written once; returns ``target``."""
+    if (target / "meta" / "info.json").exists():
+        return target
+    slots = json.loads(labels.read_text())["slots"]
+    partial = target.with_name(target.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    shutil.copytree(recording, partial)
+    dataset = LeRobotDataset(f"local/{target.name}", root=partial)
+    if len(slots) != dataset.meta.total_episodes:
+        raise ValueError(
+            f"{labels} labels {len(slots)} episodes; {recording} has {dataset.meta.total_episodes}"
+        )
+    modify_tasks(dataset, episode_tasks={episode: told(slot) for episode, slot in enumerate(slots)})
+    partial.rename(target)
+    return target
 
 
 def roll_out(checkpoint: Path, outcome_log: Path, episodes: int, first_seed: int, shift: int) -> dict:
@@ -203,17 +231,28 @@ def main() -> None:
         default=50,
         help=f"also roll out told the right mug from seed {FAR_SEED:,}; 0 = skip",
     )
-    args = parser.parse_args()
-    study = Study(args.output, args.results, args.name)
-    key = f"{row_key(TASK, args.camera, args.vision_lr)}, told the slot"
-    effect_key = f"{key}, instruction effect"
-    dataset = study.dataset(
-        ToldSlotMikasaEnv(task=TASK, end_on_success=False, wrist_camera=args.camera == "wrist"),
-        args.episodes,
-        seed=RECORD_SEED,
-        name=key,
-        action_noise=ACTION_NOISE,
+    parser.add_argument(
+        "--told-from", type=Path, default=None, help="a recording of memory_vs_none's to tell, not record"
     )
+    parser.add_argument("--labels", type=Path, default=None, help="--told-from's label file (cue_target's)")
+    args = parser.parse_args()
+    if (args.told_from is None) != (args.labels is None):
+        raise ValueError("--told-from and --labels go together (a recording and cue_target's labels of it)")
+    study = Study(args.output, args.results, args.name)
+    if args.told_from is None:
+        key = f"{row_key(TASK, args.camera, args.vision_lr)}, told the slot"
+        dataset = study.dataset(
+            ToldSlotMikasaEnv(task=TASK, end_on_success=False, wrist_camera=args.camera == "wrist"),
+            args.episodes,
+            seed=RECORD_SEED,
+            name=key,
+            action_noise=ACTION_NOISE,
+        )
+    else:
+        episodes = LeRobotDataset(f"local/{args.told_from.name}", root=args.told_from).meta.total_episodes
+        key = f"{row_key(TASK, args.camera, args.vision_lr, episodes)}, told the slot"
+        dataset = told_recording(args.told_from, args.labels, args.output / f"data_{slug(key)}")
+    effect_key = f"{key}, instruction effect"
     row_overrides = {"image_key": f"{OBS_IMAGES}.{args.camera}", "vision_lr": f"{args.vision_lr:g}"}
     for variant in [v.strip() for v in args.variants.split(",")]:
         settings = variant_settings(variant, args.steps, args.threads, row_overrides)
