@@ -17,11 +17,12 @@ the held-out frames (the norm of its std across them over the norm of their mean
 depends on the image at all). ``--seeds`` trains each probe once per seed (the initialisation and the
 batches' draw): how reliably, not only whether, the token learns the slot.
 ``--train-on`` trains on a recording's first frames instead (as the policy sees them: decoded from its
-videos; with ``--live`` the same scenes rendered again at their seeds), labelled by ``cue_target``'s label
+videos; with ``--live`` the same scenes rendered again at their seeds; with ``--every-cue-frame`` every
+frame that shows the cue, as the policy's cue target trains on them), labelled by ``cue_target``'s label
 file, and holds out the last third of the resets as before.
 
     python -m benchmarks.mikasa.cue_learnability [--probes "top p16 lr 0.001,..."] [--steps 800] [--seeds 0] [--batch 16]
-        [--train-on outputs/mikasa_dart/data_... --labels outputs/mikasa_cue_target/cue_labels_....json]
+        [--train-on outputs/mikasa_dart/data_... --labels outputs/mikasa_cue_target/cue_labels_....json [--every-cue-frame]]
 """
 
 from __future__ import annotations
@@ -124,21 +125,33 @@ def cue_frames(seeds) -> tuple[dict[str, torch.Tensor], torch.Tensor, str]:
     return images, torch.tensor(slots), instruction
 
 
-def recorded_cue_frames(recording: Path, labels: Path, live: bool) -> tuple[dict[str, Tensor], Tensor]:
+def recorded_cue_frames(
+    recording: Path, labels: Path, live: bool, every_cue_frame: bool = False
+) -> tuple[dict[str, Tensor], Tensor]:
     """Each recorded episode's first frame (camera -> [E, 3, H, W] in [0, 1]) and its slot [E], from
     ``labels`` (``cue_target``'s file, by episode index): decoded from the dataset's videos, or with
-    ``live`` rendered again by a reset at the episode's seed (the same scene, not through the video)."""
+    ``live`` rendered again by a reset at the episode's seed (the same scene, not through the video).
+    ``every_cue_frame``: every frame that shows the cue (the first ``cue_steps``, as the policy's cue
+    target trains on them), decoded."""
     dataset = LeRobotDataset(f"local/{recording.name}", root=recording)
     starts = [int(i) for i in dataset.meta.episodes["dataset_from_index"]]
     labelled = json.loads(labels.read_text())
     if len(labelled["slots"]) != len(starts):
         raise ValueError(f"{labels} labels {len(labelled['slots'])} episodes; {recording} has {len(starts)}")
+    if live and every_cue_frame:
+        raise ValueError("every_cue_frame decodes the recording: it does not go with live")
     if live:
         images, _, _ = cue_frames(labelled["seeds"])
-    else:
-        frames = [dataset[i] for i in starts]
-        images = {c: torch.stack([f[f"{OBS_IMAGES}.{c}"] for f in frames]) for c in CAMERAS}
-    return images, torch.tensor(labelled["slots"])
+        return images, torch.tensor(labelled["slots"])
+    shown = labelled["cue_steps"] if every_cue_frame else [1] * len(starts)
+    rows = [
+        (start + k, slot)
+        for start, n, slot in zip(starts, shown, labelled["slots"], strict=True)
+        for k in range(n)
+    ]
+    frames = [dataset[i] for i, _ in rows]
+    images = {c: torch.stack([f[f"{OBS_IMAGES}.{c}"] for f in frames]) for c in CAMERAS}
+    return images, torch.tensor([slot for _, slot in rows])
 
 
 def train_probe(
@@ -235,6 +248,11 @@ def main() -> None:
     parser.add_argument(
         "--live", action="store_true", help="--train-on's scenes rendered again at their seeds, not decoded"
     )
+    parser.add_argument(
+        "--every-cue-frame",
+        action="store_true",
+        help="--train-on's every frame that shows the cue (1-5 an episode), not only the first",
+    )
     parser.add_argument("--json", type=Path, default=results_path(__file__), help="where the curves go")
     args = parser.parse_args()
     chosen = PROBES if args.probes is None else [p for p in PROBES if p.name in args.probes.split(",")]
@@ -247,11 +265,14 @@ def main() -> None:
     images, slots, instruction = cue_frames(range(first, FIRST_SEED + args.episodes))
     print(f"{TASK}: {len(slots)} cue frames from seed {first}, slots {slots.bincount().tolist()}")
     if args.train_on is not None:
-        recorded, recorded_slots = recorded_cue_frames(args.train_on, args.labels, args.live)
+        recorded, recorded_slots = recorded_cue_frames(
+            args.train_on, args.labels, args.live, args.every_cue_frame
+        )
         images = {c: torch.cat([recorded[c], x]) for c, x in images.items()}
         slots, n_train = torch.cat([recorded_slots, slots]), len(recorded_slots)
         print(
-            f"training on {n_train} first frames of {args.train_on}{', rendered again' if args.live else ''}"
+            f"training on {n_train} {'cue' if args.every_cue_frame else 'first'} frames of {args.train_on}"
+            f"{', rendered again' if args.live else ''}"
         )
     seeds = [int(seed) for seed in args.seeds.split(",")]
     rows = [
@@ -279,6 +300,7 @@ def main() -> None:
             "held_out": len(slots) - n_train,
             "trained_on": None if args.train_on is None else str(args.train_on),
             "rendered_again": args.live,
+            "every_cue_frame": args.every_cue_frame,
             "rows": rows,
         },
     )

@@ -24,9 +24,10 @@ choice rises towards the told-the-mug bound (``told_slot``: 65-70%), the bottlen
 labels are found part by part, from each part's first seed). ``--untaught`` adds the target to another of
 ``memory_vs_none``'s memory variants, e.g. "... + token positions", whose read can keep where a token lies.
 ``--cue-warmup-steps`` trains the heads (and the VLM under them) alone for the first steps of ``--steps``,
-so that the cue frames' tokens hold the slot before the action loss joins.
+so that the cue frames' tokens hold the slot before the action loss joins; ``--llm-lr`` gives the LLM its
+own lr (``cue_learnability``: at the lr's 1e-3 its EOS state often collapses to a constant).
 
-    python -m benchmarks.mikasa.cue_target [--cue-weight 1] [--cue-warmup-steps 0] [--steps 3000] [--seed 1000]
+    python -m benchmarks.mikasa.cue_target [--cue-weight 1] [--cue-warmup-steps 0] [--llm-lr 1e-4] [--steps 3000] [--seed 1000]
         [--threads N]
         [--more-episodes 200 --record-processes 2] [--untaught "memory + ... + token positions"]
         [--demonstrations outputs/mikasa_dart] [--output outputs/mikasa_cue_target]
@@ -189,6 +190,9 @@ def main() -> None:
     )
     parser.add_argument("--vision-lr", type=float, default=1e-4)
     parser.add_argument(
+        "--llm-lr", type=float, default=None, help="the LLM's own lr (--policy.llm_lr; default: the lr)"
+    )
+    parser.add_argument(
         "--far-seed-episodes", type=int, default=50, help=f"also evaluate from seed {FAR_SEED:,}; 0 = skip"
     )
     parser.add_argument(
@@ -219,6 +223,7 @@ def main() -> None:
     labels_file = labels(study, recording)
     name = f"{args.untaught}{TAUGHT}{args.cue_weight:g}"
     name += f" + heads alone {args.cue_warmup_steps}" if args.cue_warmup_steps else ""
+    name += f" + llm lr {args.llm_lr:g}" if args.llm_lr is not None else ""
     name += f" + seed {args.seed}" if args.seed != SETTINGS.seed else ""
     overrides = {
         "image_key": f"{OBS_IMAGES}.{CAMERA}",
@@ -227,7 +232,7 @@ def main() -> None:
         "cue_labels": str(labels_file.resolve()),
         "cue_weight": f"{args.cue_weight:g}",
         "cue_warmup_steps": str(args.cue_warmup_steps),
-    }
+    } | ({} if args.llm_lr is None else {"llm_lr": f"{args.llm_lr:g}"})
     settings = replace(variant_settings(args.untaught, args.steps, args.threads, overrides), seed=args.seed)
 
     def run() -> dict:
