@@ -131,8 +131,8 @@ def recorded_cue_frames(
     """Each recorded episode's first frame (camera -> [E, 3, H, W] in [0, 1]) and its slot [E], from
     ``labels`` (``cue_target``'s file, by episode index): decoded from the dataset's videos, or with
     ``live`` rendered again by a reset at the episode's seed (the same scene, not through the video).
-    ``every_cue_frame``: every frame that shows the cue (the first ``cue_steps``, as the policy's cue
-    target trains on them), decoded."""
+    ``every_cue_frame``: every frame that shows the cue instead (the first ``cue_steps`` of each episode,
+    as the policy's cue target trains on them; [N, 3, H, W] and [N]), decoded."""
     dataset = LeRobotDataset(f"local/{recording.name}", root=recording)
     starts = [int(i) for i in dataset.meta.episodes["dataset_from_index"]]
     labelled = json.loads(labels.read_text())

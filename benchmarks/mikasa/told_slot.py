@@ -109,14 +109,13 @@ def told_recording(recording: Path, labels: Path, target: Path) -> Path:
     if (target / "meta" / "info.json").exists():
         return target
     slots = json.loads(labels.read_text())["slots"]
+    episodes = LeRobotDataset(f"local/{recording.name}", root=recording).meta.total_episodes
+    if len(slots) != episodes:
+        raise ValueError(f"{labels} labels {len(slots)} episodes; {recording} has {episodes}")
     partial = target.with_name(target.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     shutil.copytree(recording, partial)
     dataset = LeRobotDataset(f"local/{target.name}", root=partial)
-    if len(slots) != dataset.meta.total_episodes:
-        raise ValueError(
-            f"{labels} labels {len(slots)} episodes; {recording} has {dataset.meta.total_episodes}"
-        )
     modify_tasks(dataset, episode_tasks={episode: told(slot) for episode, slot in enumerate(slots)})
     partial.rename(target)
     return target
