@@ -123,10 +123,10 @@ $(MIKASA_STAMP): $(STAMP)
 	@touch $@
 
 demo: $(STAMP)
-	$(VENV)/bin/python examples/memory_demo.py
+	$(VENV)/bin/python -m examples.memory_demo
 
 test: $(STAMP) $(LIBERO_STAMP) $(MIKASA_STAMP)
-	$(VENV)/bin/python -m pytest tests --durations=15
+	$(VENV)/bin/python -m pytest tests -n 2 --dist worksteal --durations=15
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check lerobot_policy_memoryvla tests examples benchmarks

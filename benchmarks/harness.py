@@ -1,7 +1,7 @@
 """What the benchmarks share: the command line, building policies and inputs, timing with device
 synchronisation, in-process rollouts of a checkpoint, and reporting (a markdown table on stdout and a JSON
 file with the machine in the script's ``results/`` folder). The record -> train -> evaluate skeleton of the
-memory experiments is ``lerobot_policy_memoryvla.experiment.Study``.
+memory experiments is ``benchmarks.study.Study``.
 
 Run every benchmark from the repository root as a module: ``python -m benchmarks.<room>.<script>``."""
 
@@ -39,7 +39,7 @@ def parser(description: str) -> argparse.ArgumentParser:
 def study_parser(
     script: str, description: str, output: str, steps: int, episodes: int = 200, eval_episodes: int = 100
 ) -> argparse.ArgumentParser:
-    """The command line every memory experiment (``experiment.Study``) shares: its work folder, where its
+    """The command line every memory experiment (``study.Study``) shares: its work folder, where its
     results go (default ``results/`` beside ``script``), demonstrations, training steps, evaluation episodes."""
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--output", type=Path, default=Path(output), help="datasets, checkpoints, evaluations")

@@ -11,7 +11,7 @@
 5. inspect the memory checkpoint on one evaluation episode (``lerobot_policy_memoryvla.inspect_memory``):
    what each model call reads from the bank, saved beside the bar plot as ``attention_<task>.png``.
 
-    python examples/memory_demo.py [--task ShellGame] [--steps N] [--burn-in N] [--output DIR]
+    python -m examples.memory_demo [--task ShellGame] [--steps N] [--burn-in N] [--output DIR]   # from the repository root
 """
 
 from __future__ import annotations
@@ -23,9 +23,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from lerobot_policy_memoryvla.envs import MemorySuiteEnv, make_memory_env, record
-from lerobot_policy_memoryvla.envs.memory_suite import TASKS, check_no_chunk_leak
-from lerobot_policy_memoryvla.experiment import (
+from benchmarks.study import (
     Clock,
     TrainSettings,
     bar_plot,
@@ -36,6 +34,8 @@ from lerobot_policy_memoryvla.experiment import (
     slug,
     train,
 )
+from lerobot_policy_memoryvla.envs import MemorySuiteEnv, make_memory_env, record
+from lerobot_policy_memoryvla.envs.memory_suite import TASKS, check_no_chunk_leak
 
 # memory_type of each variant (TrainSettings.with_memory_type: the burn-in only where there is a bank).
 VARIANTS = {"memory": "both", "no memory": "none"}
@@ -82,6 +82,13 @@ def main() -> None:
         "--burn-in", type=int, default=defaults.memory_burn_in, help="memory_burn_in of the memory run"
     )
     parser.add_argument("--eval-episodes", type=int, default=100, help="per evaluation seed")
+    parser.add_argument(
+        "--eval-seeds",
+        type=int,
+        default=len(EVAL_SEEDS),
+        choices=range(1, len(EVAL_SEEDS) + 1),
+        help=f"how many of the evaluation seeds {EVAL_SEEDS} (the first ones)",
+    )
     args = parser.parse_args()
     if args.output is None:
         args.output = Path("outputs/demo") / time.strftime("%Y-%m-%d_%H-%M-%S")
@@ -131,7 +138,7 @@ def main() -> None:
                                 seed=seed,
                                 threads=1,
                             )
-                            for seed in EVAL_SEEDS
+                            for seed in EVAL_SEEDS[: args.eval_seeds]
                         ]
                     ),
                     "checkpoint": str(checkpoint),

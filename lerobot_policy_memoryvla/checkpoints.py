@@ -1,7 +1,6 @@
-"""Everything that reads a checkpoint: files from a folder or the hub, pretrained transformers parts, the
-checks a MemoryVLA checkpoint passes before the network is built (its weights file and its saved
-processors), the starting points a fresh policy is initialised from (``pretrained_vlm``,
-``pretrained_action_expert``) and the tokenizer a converted VLM brings.
+"""The checks a MemoryVLA checkpoint passes before the network is built (its weights file and its saved
+processors) and the starting points a fresh policy is initialised from (``pretrained_vlm``,
+``pretrained_action_expert``). Finding the files is ``hub.py``'s.
 
 Each check names the file and what is wrong with it, so that a wrong or damaged checkpoint stops before
 anything runs on it instead of as a list of size errors or a silent 0% evaluation.
@@ -13,22 +12,21 @@ import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
-from huggingface_hub import constants, hf_hub_download
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
-from huggingface_hub.errors import RemoteEntryNotFoundError
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.processor.normalize_processor import NormalizerProcessorStep, UnnormalizerProcessorStep
-from lerobot.utils.constants import ACTION, POLICY_PREPROCESSOR_DEFAULT_NAME
+from lerobot.utils.constants import ACTION
 from safetensors import safe_open
-from safetensors.torch import load_file
 
 from .configuration_memoryvla import MemoryVLAConfig
-
-if TYPE_CHECKING:
-    from .processor_memoryvla import MemoryVLAPromptTokenizerStep
+from .hub import HUB_KWARGS, checkpoint_file
+from .processor_memoryvla import (
+    MemoryVLAPromptTokenizerStep,
+    MemoryVLAResizeImageStep,
+    required_processor_steps,
+)
 
 # What each starting-point field of the config initialises (state-dict prefixes of the policy). The VLM
 # includes the SE bottleneck: trained in a MemoryVLA checkpoint, the converter's own init in a CogACT or
@@ -37,7 +35,6 @@ STARTING_POINTS = {
     "pretrained_vlm": ("model.cognition.",),
     "pretrained_action_expert": ("model.action_expert.",),
 }
-HUB_KWARGS = ("revision", "cache_dir", "force_download", "proxies", "token", "local_files_only")
 # The first weight that depends on the action size: Linear(action_dim -> hidden) of the DiT.
 ACTION_INPUT_WEIGHT = "model.action_expert.net.x_embedder.weight"
 
@@ -92,42 +89,6 @@ def check_checkpoint(
     check_weights_file(weights, config)
     check_saved_processors(config, resolve, require_action_stats=require_action_stats)
     return config
-
-
-def checkpoint_file(name_or_path, filename: str, **hub_kwargs) -> Path | None:
-    """Local path of ``filename`` in a checkpoint folder or hub repository; None when it has no such file."""
-    if Path(name_or_path).is_dir():
-        path = Path(name_or_path) / filename
-        return path if path.is_file() else None
-    try:
-        return Path(hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs))
-    except RemoteEntryNotFoundError:
-        return None
-
-
-def load_pretrained(loader, name_or_path: str, what: str, **kwargs):
-    """``loader(name_or_path, **kwargs)`` (a transformers ``from_pretrained``) with an error that says which
-    path was tried and whether the hub could have been asked, instead of a bare "can't connect"."""
-    try:
-        return loader(name_or_path, **kwargs)
-    except (OSError, ValueError) as error:  # transformers' errors for a bad id, a miss, an empty folder
-        path = Path(name_or_path).expanduser()
-        if path.is_dir():
-            where = f"the local directory {str(path)!r} holds no loadable {what}"
-        elif path.exists():
-            where = f"{str(path)!r} is a file, not a directory"
-        else:
-            where = f"{name_or_path!r} is not a local directory, so it was taken as a hub id"
-        hub = (
-            "the Hugging Face hub is switched off (HF_HUB_OFFLINE=1)"
-            if constants.HF_HUB_OFFLINE
-            else "the Hugging Face hub was not reachable or has no such repository"
-        )
-        raise OSError(
-            f"Could not load the {what} from {name_or_path!r}: {where}, and {hub}. Point it at a local "
-            f"directory written by `save_pretrained` (or a hub snapshot in the cache). "
-            f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
-        ) from error
 
 
 def load_starting_points(policy) -> None:
@@ -193,12 +154,6 @@ def check_saved_processors(
     not when training replaces the statistics with a dataset's) the action statistics missing from a
     (un)normaliser's state.
     """
-    from .processor_memoryvla import (  # the processor module imports this one
-        MemoryVLAPromptTokenizerStep,
-        MemoryVLAResizeImageStep,
-        required_processor_steps,
-    )
-
     action_stats = _STATS_OF_MODE[config.normalization_mapping["ACTION"]]
     for name, required in required_processor_steps(config).items():
         path = resolve(f"{name}.json")
@@ -246,20 +201,3 @@ def check_saved_processors(
                 and "tokenizer_json" not in state_names
             ):
                 raise ValueError(f"{path}: the prompt tokenizer step has no saved tokenizer in its state.")
-
-
-def saved_prompt_tokenizer(checkpoint: str, max_length: int) -> MemoryVLAPromptTokenizerStep:
-    """The prompt tokenizer stored in a MemoryVLA checkpoint's preprocessor (folder or hub id): a
-    converted VLM brings the tokenizer it was trained with."""
-    from .processor_memoryvla import MemoryVLAPromptTokenizerStep  # imports this module
-
-    spec_file = checkpoint_file(checkpoint, f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json")
-    steps = json.loads(Path(spec_file).read_text())["steps"] if spec_file else []
-    name = MemoryVLAPromptTokenizerStep._registry_name
-    step = next((s for s in steps if s.get("registry_name") == name and "state_file" in s), None)
-    state_file = checkpoint_file(checkpoint, step["state_file"]) if step else None
-    if state_file is None:
-        raise FileNotFoundError(f"{checkpoint!r} has no saved {name!r} step to take the tokenizer from.")
-    tokenizer = MemoryVLAPromptTokenizerStep(max_length=max_length)
-    tokenizer.load_state_dict(load_file(state_file))
-    return tokenizer

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from torchvision.transforms import InterpolationMode
 from transformers import AutoConfig, AutoModel
 
-from .checkpoints import load_pretrained
+from .hub import load_pretrained
 
 
 def build_featurizer(name: str, kwargs: dict[str, Any], weights: str | None) -> nn.Module:

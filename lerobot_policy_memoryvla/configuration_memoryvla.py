@@ -1,9 +1,10 @@
 """Configuration of the MemoryVLA policy (Shi et al., ICLR 2026).
 
-Every field below is settable from the LeRobot CLIs as ``--policy.<field>=...``. Fields marked "preset"
-default to ``None`` and are filled from ``presets.PRESETS`` by ``preset`` (``paper``, ``small``, ``cpu`` or ``tiny``); a
-value given explicitly always wins over the preset. After ``__post_init__`` no field is ``None`` any
-more, so a saved ``config.json`` rebuilds exactly the same network without knowing about presets.
+Every field is settable from the LeRobot CLIs as ``--policy.<field>=...`` and documented where it is
+declared, with its origin. Fields marked "preset" default to ``None`` and are filled from
+``presets.PRESETS`` by ``preset`` (``paper``, ``small``, ``cpu`` or ``tiny``); a value given explicitly always
+wins over the preset. After ``__post_init__`` no preset field is ``None`` any more, so a saved
+``config.json`` rebuilds exactly the same network without knowing about presets.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ from typing import Any
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGE
+from transformers import AutoConfig
 
+from .hub import load_pretrained
 from .presets import PRESETS
 
 # The paper's random resized crop keeps this fraction of the image's area (aspect 1); evaluation crops the
@@ -44,263 +47,241 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
 class MemoryVLAConfig(PreTrainedConfig):
     """MemoryVLA: VLM cognition -> Perceptual-Cognitive Memory Bank -> memory-conditioned DiT action expert.
 
-    Size presets
-        preset: "paper" (the paper's 8B model), "small" (one 24 GB GPU), "cpu" (128 px simulator cameras
-            on a CPU, e.g. Mikasa-Robo) or "tiny" (CPU tests/demo).
-            It fills every field documented as "preset" that is left at None.
+    The fields you will most likely change: ``preset`` (the size), ``pretrained_vlm`` (the starting point),
+    ``memory_type`` / ``memory_length`` (the memory), ``memory_window`` (the history each training sample
+    loads), ``chunk_size`` / ``n_action_steps`` (the chunks), ``gripper_index`` (your action layout) and
+    ``optimizer_lr``.
 
-    Vision-language cognition (section 3.2)
-        dino_backbone / siglip_backbone: timm model names (with pretrained tag) of the two ViTs that run in
-            parallel on the current frame; their patch tokens (second-to-last block, no final norm, prefix
-            tokens dropped) are concatenated on channels. Preset.
-        dino_kwargs / siglip_kwargs: extra `timm.create_model` arguments (img_size, or shrunken sizes for
-            the tiny preset). Preset.
-        dino_weights / siglip_weights: None = random init, "timm" = timm's published weights for the model
-            name (downloaded from the hub), or a path to a local weight file with timm's key names. Only
-            used when a policy is built fresh, never when loading a MemoryVLA checkpoint. Preset.
-        image_size: side length the preprocessor resizes the camera image to; a backbone with another
-            input size resizes again inside the model. Preset.
-        image_key: the camera fed to the model (MemoryVLA uses one third-person RGB view). None = the
-            first visual input feature.
-        llm_config: the causal LM's architecture as a transformers config dict (with "model_type"). Stored
-            in the checkpoint so that it rebuilds offline. None = read from `llm_name_or_path`. Preset.
-        llm_name_or_path: hub id or local directory of the LM weights (`AutoModel.from_pretrained`);
-            None = random init from `llm_config`. Used only when building a fresh policy. Preset.
-        tokenizer_name_or_path: hub id or local directory of the tokenizer; None = `llm_name_or_path`, or
-            the built-in byte-level tokenizer when that is None too. With `pretrained_vlm` the tokenizer
-            saved in that checkpoint is used instead. The tokenizer is embedded in the
-            saved preprocessor, so checkpoints never need it again.
-        tokenizer_max_length: padded length of the tokenized prompt (BOS + prompt + EOS). Preset.
-        perceptual_dim: channels d_p of the 256 (16x16) perceptual tokens after the SE bottleneck. Preset.
-        perceptual_squeeze_dim: channels of the squeeze-excitation gate inside the bottleneck.
-        freeze_vision_backbones / freeze_llm: exclude those parameters from training (the paper trains
-            everything).
-        pretrained_vlm: a MemoryVLA checkpoint (folder or hub id, e.g. made by ``convert openvla`` or
-            ``convert cogact``) whose vision backbones, SE bottleneck, projector and LLM initialise a fresh
-            policy: the paper's starting points (OpenVLA-7B for LIBERO, CogACT-Large for Bridge/Fractal;
-            their conversions hold the converter's init of the SE bottleneck), or a trained MemoryVLA
-            checkpoint of the same size (e.g. one trained without memory). Used only when
-            a policy is built fresh, and then instead of `dino_weights`/`siglip_weights`/`llm_name_or_path`.
-        pretrained_action_expert: likewise for the DiT action expert (``convert cogact``: CogACT's DiT, with
-            MemoryVLA's perception attention freshly initialised).
-        converted_from: set by the converter: which authors' checkpoint these weights came from
-            (informational, shown in the model card).
-        gradient_checkpointing: recompute the LLM's activations (per decoder layer) in the backward pass to
-            save memory (the paper's setting).
-        vision_gradient_checkpointing: likewise for the ViT blocks of both featurizers.
-
-    Perceptual-Cognitive Memory Bank (section 3.3)
-        memory_type: "both", "cognitive" (only the cognitive stream has memory), "perceptual" or "none"
-            (the no-memory baseline: the current tokens go straight to the action expert).
-        memory_length: L, the entries each stream's bank holds per env row.
-        n_retrieval_layers: transformer layers of cross-attention from the current tokens to the bank.
-        memory_num_heads: attention heads of those layers; 1 is the authors' single-head block.
-        memory_timestep_encoding: add the sinusoidal+MLP encoding of each entry's timestep to its keys.
-        memory_token_positions: add a learned embedding of each token's place among its frame's tokens
-            (which image patch) to the retrieval's queries and keys, so that a query can also read an
-            entry by place, not only by content and timestep. Zero at init, i.e. the authors' block.
-            Not in the paper.
-        memory_fusion: "gate" (x~ = g*H + (1-g)*x, g = sigmoid(W[x;H])) or "add" ((x + H) / 2).
-        memory_consolidation: "merge" (average the most cosine-similar adjacent pair when the bank
-            overflows; the merged entry keeps the earlier timestep) or "fifo" (drop the oldest).
-        memory_write: what is stored: "raw" working-memory tokens (the authors' code) or the "fused" ones
-            (the paper's text).
-        memory_entry_gradient: in training, let the entries written by the window's frames carry gradient,
-            so that a frame's loss also trains the encoders of the earlier frames it retrieved (False: the
-            authors' detached entries; then an encoder learns to represent a cue only from frames whose
-            own action chunk depends on it). Burn-in frames never carry gradient. Not in the paper.
-
-    Training with a history window (LeRobot samples single frames in random order)
-        memory_window: W frames loaded per sample through the delta indices; the bank is rebuilt through
-            them in temporal order and each frame reads the entries of the frames before it.
-        memory_stride: frames between two window entries. None = `n_action_steps` (1 with the action
-            ensemble), so that one entry is one model call at inference, in the same timestep unit.
-        memory_burn_in: older frames loaded before the window (at `memory_burn_in_stride`) that only fill
-            the bank: they pass the VLM and the memory step without gradients and get no loss. None (the
-            default) = `memory_length` with memory, 0 without: the window's first frame then reads a bank of
-            as many entries as a mid-episode inference call does, and the training bank overflows and
-            consolidates as the inference bank does once an episode is longer than L model calls. 0 = the
-            window alone (the bank starts empty at the window's first frame, and a window of W <= L frames
-            never consolidates): the first frames of a window are then supervised with a bank that lacks
-            everything before the window, which inference never sees; on the memory suite that alone kept
-            memory at 77% instead of 100% (docs/memory_suite.md, the demo). The burn-in frames cost a VLM forward each
-            (no backward): `python benchmarks/train_step.py` measures the step cost. Needs a memory.
-        memory_burn_in_stride: frames between two burn-in entries; None = `memory_stride`. A coarser stride
-            reaches further back for the same cost.
-        memory_keep_first_frame: when a sample's frames reach back past its episode's start but miss the
-            episode's first frame (a sample at a frame that is not a multiple of the stride), keep that first
-            frame (which LeRobot loads into the padded slots) as one entry at timestep 0, as every inference
-            bank holds it from the episode's first call. False: the padded slots are dropped and such a
-            bank starts at the sample's earliest real frame. Needs a memory. Not in the paper.
-        loss_frames: "all" supervises the action chunk of every frame of the window (the authors' group
-            loader); "last" only the current frame.
-        loss_weighting: how the supervised frames of a window are weighted so that the objective does not
-            depend on a frame's place in its episode (a window ends at a uniformly sampled frame, so
-            without weights the first frames of an episode are supervised by W windows and the last by
-            one). "frames": every frame of the dataset has the same expected weight (long episodes weigh
-            more, as with single-frame policies); "episodes": every episode has the same total weight (the
-            authors' group loader draws whole trajectories). Both need the episode lengths, which the policy
-            reads from the dataset metadata that lerobot-train passes (`make_policy(ds_meta=...)`).
-        augment_images: the paper's augmentation (random resized crop of 90% area, brightness, contrast,
-            saturation, hue), training only. A model trained with it is evaluated on the centre crop of the
-            same area (the authors' evaluation; the preprocessor's ``memoryvla_center_crop`` step).
-        augment_scope: "window" draws one augmentation per window and applies it to all of its frames (the
-            camera does not jump within a history); "frame" draws one per frame (the authors' loader).
-        fps: dataset frame rate, used to turn sample timestamps into frame indices. None = taken from the
-            dataset when the policy is built for training; a value other than the dataset's is an error.
-
-    Memory-conditioned action expert (section 3.4)
-        chunk_size: actions predicted per model call (T).
-        n_action_steps: actions executed from each chunk before the model is called again.
-        dit_hidden_size / dit_depth / dit_num_heads: DiT size. Preset.
-        dit_mlp_ratio: DiT feed-forward width factor.
-        perception_attention: cross-attention from the action tokens to the fused perceptual tokens in
-            every block (off: the CogACT action expert, conditioned on the cognitive token only).
-        num_train_timesteps / beta_schedule: diffusion noise schedule (diffusers names).
-        num_inference_steps: DDIM sampling steps (eta 0).
-        timestep_spacing: the DDIM timesteps (diffusers' names). "trailing": 99, 89, ..., 9 for 10 of 100
-            steps, starting from the last training step (pure noise under this schedule); "leading": 90, 80,
-            ..., 0, the authors' (CogACT's "ddim10" respacing). The authors' sampler is "leading" with
-            `clip_sample=false`.
-        clip_sample: clip each predicted clean chunk to [-1, 1], the range of normalised actions. The
-            default (trailing, clipped) is stable: at t=99 1/sqrt(alpha_bar) is about 2000 under this
-            schedule, so an unclipped first step amplifies any error of eps by that factor.
-        repeated_diffusion_steps: noise draws per training sample.
-        action_padding: chunk steps past the episode end. "mask": excluded from the loss, each chunk averaged
-            over its real steps; "neutral": the authors' choice, filled with the neutral action (zero motion,
-            the gripper held at its last value; meant for delta end-effector actions) by the preprocessor and
-            supervised like the others (element-wise mean over all T x A values).
-        cfg_dropout: probability of replacing the fused cognitive token by the learned unconditional
-            embedding during training.
-        cfg_scale: classifier-free guidance scale at inference; 1 skips the unconditional branch.
-
-    Inference
-        compile_model: `torch.compile` the memory streams and the DiT (in place, so checkpoints do not change);
-            the first calls pay the compilation. The VLM is left to the user (e.g. `policy.model.cognition.compile()`).
-        action_ensemble: CogACT's adaptive ensemble: query the model every step and average the actions that
-            the last `ensemble_horizon` chunks predicted for this step, weighted by
-            softmax(ensemble_alpha * cosine similarity to the newest prediction).
-        ensemble_horizon / ensemble_alpha: see above (the authors use 7 on WidowX, 2 on the Google robot).
-
-    Actions
-        global_action_quantiles: normalise actions with the 1st/99th percentiles of all frames of the
-            training dataset, recomputed from its data files (LeRobot's stats.json averages per-episode
-            percentiles, which is narrower when episodes move differently); False uses stats.json.
-        gripper_index: index of the gripper in the action vector (6 for 7-DoF arms), or None. When set the
-            gripper is left unnormalised (unless `normalize_gripper`) and, with `binarize_gripper`,
-            snapped on output to the nearer end of its dataset range.
-        gripper_env_values: the values sent to the env for a gripper at the low / high end of the dataset
-            range; None = those ends themselves. Data in the RLDS convention (0 closed, 1 open: the authors'
-            checkpoints, OpenVLA's LIBERO data) evaluated in LeRobot's LIBERO env (-1 open, +1 closed)
-            needs [1.0, -1.0].
-
-    Optimisation (the paper: AdamW, lr 2e-5, no weight decay, clip 1.0, constant schedule)
-        optimizer_lr / optimizer_betas / optimizer_eps / optimizer_weight_decay / optimizer_grad_clip_norm.
-        vision_lr / llm_lr: separate learning rates of the vision backbones and of the LLM (None = lr).
-        dtype: autocast dtype that lerobot-train hands to Accelerate ("bfloat16" for GPUs). Preset.
+    Each field's comment names where it comes from:
+        [paper]      the MemoryVLA paper (section or table);
+        [authors]    the authors' code where the paper is silent, or where it differs (then both are named);
+        [LeRobot]    an adaptation to LeRobot (its names, its data loading, its CLIs);
+        [ours]       this project's own choice, not in the paper or the authors' code (docs/differences.md).
+    "Preset" fields default to None and are filled by ``preset``; an explicit value always wins.
     """
 
+    # --- Size ---------------------------------------------------------------------------------------------
+    # [ours] "paper" (the paper's 8B model), "small" (one 24 GB GPU), "cpu" (128 px simulator cameras on a
+    # CPU) or "tiny" (tests, the demo): fills every "preset" field left at None (presets.PRESETS).
     preset: str = "paper"
 
-    # Vision-language cognition.
+    # --- Vision-language cognition (paper section 3.2) --------------------------------------------------
+    # [paper] timm names of the two ViTs run in parallel on the current frame (DINOv2 ViT-L/14 with
+    # registers + SigLIP SO400M/14); their patch tokens (second-to-last block, no final norm, prefix tokens
+    # dropped: [authors]) are concatenated on channels. This one: DINOv2's. Preset.
     dino_backbone: str | None = None
-    dino_kwargs: dict[str, Any] | None = None
-    dino_weights: str | None = None
+    # [paper] likewise, SigLIP's. Preset.
     siglip_backbone: str | None = None
+    # [ours] extra `timm.create_model` arguments of DINOv2 (img_size, or the miniature sizes of cpu/tiny).
+    # Preset.
+    dino_kwargs: dict[str, Any] | None = None
+    # [ours] likewise for SigLIP. Preset.
     siglip_kwargs: dict[str, Any] | None = None
+    # [ours] DINOv2's weights: None = random init, "timm" = timm's published weights for the name (from the
+    # hub), or a local weight file with timm's key names. Only when a policy is built fresh, never when
+    # loading one. Preset.
+    dino_weights: str | None = None
+    # [ours] likewise for SigLIP. Preset.
     siglip_weights: str | None = None
+    # [paper] 224 px: the side the preprocessor resizes the camera image to (a backbone with another input
+    # size resizes again inside the model). Preset.
     image_size: int | None = None
+    # [LeRobot] the camera fed to the model (MemoryVLA reads one third-person RGB view); None = the first
+    # visual input feature.
     image_key: str | None = None
+    # [LeRobot] the causal LM's architecture as a transformers config dict (with "model_type"), stored in
+    # the checkpoint so that it rebuilds offline; None = read from `llm_name_or_path`. Preset.
     llm_config: dict[str, Any] | None = None
+    # [paper] LLaMA-2-7B: hub id or local folder of the LM weights (`AutoModel.from_pretrained`); None =
+    # random init from `llm_config`. Only when a policy is built fresh. Preset.
     llm_name_or_path: str | None = None
+    # [LeRobot] hub id or local folder of the tokenizer; None = `llm_name_or_path`, or the built-in
+    # byte-level tokenizer when that is None too. With `pretrained_vlm` the tokenizer saved there is used.
+    # It is embedded in the saved preprocessor, so a checkpoint never needs it again.
     tokenizer_name_or_path: str | None = None
+    # [ours] padded length of the tokenized prompt (BOS + prompt + EOS). Preset.
     tokenizer_max_length: int | None = None
+    # [paper] channels d_p of the 256 (16 x 16) perceptual tokens after the SE bottleneck. Preset.
     perceptual_dim: int | None = None
+    # [authors] channels of the squeeze-excitation gate inside the SE bottleneck.
     perceptual_squeeze_dim: int = 32
+    # [ours] exclude the ViTs' parameters from training ([authors]: everything trains).
     freeze_vision_backbones: bool = False
+    # [ours] exclude the LLM's parameters from training ([authors]: everything trains).
     freeze_llm: bool = False
+    # [paper] a MemoryVLA checkpoint (folder or hub id, e.g. made by `convert openvla` / `convert cogact`)
+    # whose ViTs, SE bottleneck, projector and LLM initialise a fresh policy: the paper's starting points
+    # (OpenVLA-7B for LIBERO, CogACT-Large for Bridge/Fractal; their conversions hold the converter's init
+    # of the SE bottleneck), or a trained MemoryVLA checkpoint of the same size. Only when a policy is built
+    # fresh, and then instead of `dino_weights` / `siglip_weights` / `llm_name_or_path`.
     pretrained_vlm: str | None = None
+    # [authors] likewise for the DiT (`convert cogact`: CogACT's DiT, the perception attention new).
     pretrained_action_expert: str | None = None
+    # [ours] set by the converter: the authors' checkpoint these weights came from (for the model card).
     converted_from: str | None = None
+    # [authors] recompute the LLM's activations per decoder layer in the backward pass (saves memory).
     gradient_checkpointing: bool = False
+    # [ours] likewise for the ViT blocks of both backbones.
     vision_gradient_checkpointing: bool = False
 
-    # Perceptual-Cognitive Memory Bank.
+    # --- Perceptual-Cognitive Memory Bank (paper section 3.3, Table 5) ----------------------------------
+    # [paper] "both", "cognitive" or "perceptual" (only that stream has memory), or "none" (the no-memory
+    # baseline: the current tokens go straight to the action expert).
     memory_type: str = "both"
+    # [paper] L, the entries each stream's bank holds per env row (16; 4 and 64 in Table 5).
     memory_length: int = 16
+    # [authors] transformer layers of cross-attention from the current tokens to the bank.
     n_retrieval_layers: int = 2
+    # [ours] attention heads of those layers; 1 is the authors' single-head block.
     memory_num_heads: int = 1
+    # [paper] add the sinusoidal + MLP encoding of each entry's timestep to its keys.
     memory_timestep_encoding: bool = True
-    memory_token_positions: bool = False
+    # [paper] "gate" (x~ = g*H + (1-g)*x, g = sigmoid(W[x;H])) or "add" ((x + H) / 2).
     memory_fusion: str = "gate"
+    # [paper] "merge" (average the most cosine-similar adjacent pair when the bank overflows; the merged
+    # entry keeps the earlier timestep) or "fifo" (drop the oldest).
     memory_consolidation: str = "merge"
+    # [authors] what is stored: the "raw" working-memory tokens (the authors' code) or the "fused" ones
+    # (the paper's text).
     memory_write: str = "raw"
-    memory_entry_gradient: bool = False
 
-    # History-window training.
+    # --- Training with a history window (LeRobot samples single frames in random order) -----------------
+    # [LeRobot] W frames loaded per sample through the delta indices ([authors]: 16 frames of a trajectory);
+    # the bank is rebuilt through them in temporal order, each frame reading the entries before it.
     memory_window: int = 16
+    # [ours] frames between two window entries; None = `n_action_steps` (1 with the action ensemble), so
+    # that an entry is one model call at inference and timesteps have one unit ([authors]: frame index in
+    # training, call count at inference).
     memory_stride: int | None = None
+    # [ours] older frames loaded before the window (at `memory_burn_in_stride`) that only fill the bank:
+    # through the VLM and the memory step without gradients, no loss. None = `memory_length` with memory, 0
+    # without: the window's first frame then reads a bank as full as a mid-episode inference call's, and
+    # the training bank consolidates as the inference bank does. 0 = the window alone, whose first frames
+    # are supervised with a bank that lacks everything before it (on the memory suite that alone kept
+    # memory at 77 instead of 100 percent: docs/memory_suite.md). Each costs a VLM forward (no backward):
+    # `python -m benchmarks.performance.train_step` measures it. Needs a memory.
     memory_burn_in: int | None = None
+    # [ours] frames between two burn-in entries; None = `memory_stride` (coarser reaches further back).
     memory_burn_in_stride: int | None = None
-    memory_keep_first_frame: bool = False
+    # [authors] "all" supervises the chunk of every window frame (their group loader); "last" only the
+    # current frame's.
     loss_frames: str = "all"
+    # [ours] a window ends at a uniformly sampled frame, so unweighted, an episode's first frames are
+    # supervised by W windows and its last by one. "frames": every dataset frame has the same expected
+    # weight; "episodes": every episode the same total weight ([authors]: whole trajectories drawn). Reads
+    # the episode lengths from the dataset metadata lerobot-train passes (`make_policy(ds_meta=...)`).
     loss_weighting: str = "frames"
+    # [paper] random resized crop of 0.9 of the area, brightness, contrast, saturation, hue, training only
+    # (the appendix); [authors] evaluation takes the centre crop of the same area.
     augment_images: bool = True
+    # [ours] "window": one augmentation per window, for all its frames (the camera does not jump within a
+    # history); "frame": one per frame ([authors]).
     augment_scope: str = "window"
+    # [LeRobot] dataset frame rate, to turn sample timestamps into frame indices; None = the dataset's when
+    # the policy is built for training (another value is an error).
     fps: float | None = None
 
-    # Action expert.
+    # --- Memory-conditioned action expert (paper section 3.4) -------------------------------------------
+    # [paper] T, the actions predicted per model call.
     chunk_size: int = 16
+    # [LeRobot] actions executed from each chunk before the next call ([authors]: 8 on LIBERO, 4 on Mikasa).
     n_action_steps: int = 8
+    # [paper] the DiT's width (DiT-L: 1024). Preset.
     dit_hidden_size: int | None = None
+    # [paper] the DiT's blocks (DiT-L: 24). Preset.
     dit_depth: int | None = None
+    # [paper] the DiT's attention heads (DiT-L: 16). Preset.
     dit_num_heads: int | None = None
+    # [authors] the DiT's feed-forward width factor.
     dit_mlp_ratio: float = 4.0
+    # [paper] cross-attention from the action tokens to the fused perceptual tokens in every block (off:
+    # CogACT's action expert, conditioned on the cognitive token only).
     perception_attention: bool = True
+    # [authors] diffusion steps of the training noise schedule.
     num_train_timesteps: int = 100
+    # [authors] the noise schedule (diffusers' name).
     beta_schedule: str = "squaredcos_cap_v2"
+    # [paper] DDIM sampling steps (eta 0).
     num_inference_steps: int = 10
+    # [ours] the DDIM timesteps (diffusers' names): "trailing" 99, 89, ..., 9 starts from pure noise;
+    # "leading" 90, 80, ..., 0 is the authors' (CogACT's "ddim10"), with `clip_sample=false`.
     timestep_spacing: str = "trailing"
+    # [ours] clip each predicted clean chunk to [-1, 1], the normalised action range: at t=99,
+    # 1/sqrt(alpha_bar) is about 2000 under this schedule, so an unclipped first step amplifies any error
+    # of eps by that factor ([authors]: unclipped).
     clip_sample: bool = True
+    # [paper] noise draws per training sample.
     repeated_diffusion_steps: int = 4
+    # [ours] chunk steps past the episode end: "mask" leaves them out of the loss (each chunk averaged over
+    # its real steps); "neutral" ([authors]) fills them with the neutral action (zero motion, the gripper
+    # held; for delta end-effector actions) in the preprocessor and supervises all T x A values.
     action_padding: str = "mask"
+    # [authors] probability of replacing the fused cognitive token by the learned unconditional embedding.
     cfg_dropout: float = 0.1
+    # [paper] classifier-free guidance scale at inference; 1 skips the unconditional branch.
     cfg_scale: float = 1.5
 
-    # Inference.
+    # --- Inference ---------------------------------------------------------------------------------------
+    # [ours] `torch.compile` the memory streams and the DiT in place (checkpoints unchanged); the first
+    # calls pay the compilation. The VLM is left to the user (`policy.model.cognition.compile()`).
     compile_model: bool = False
+    # [authors] CogACT's adaptive ensemble (their SimplerEnv evaluation): call the model every step and
+    # average the actions the last `ensemble_horizon` chunks predicted for this step, weighted by
+    # softmax(ensemble_alpha * cosine similarity to the newest).
     action_ensemble: bool = False
+    # [authors] the chunks averaged: 7 on WidowX, 2 on the Google robot.
     ensemble_horizon: int = 7
+    # [authors] the sharpness of the ensemble's weights.
     ensemble_alpha: float = 0.1
 
-    # Actions.
+    # --- Actions -----------------------------------------------------------------------------------------
+    # [ours] normalise actions with the 1st/99th percentiles ([authors]) of all frames of the training
+    # dataset, recomputed from its data files (LeRobot's stats.json averages per-episode percentiles, which
+    # is narrower when episodes move differently); False uses stats.json.
     global_action_quantiles: bool = True
+    # [authors] the gripper's index in the action vector (6 for 7-DoF arms), or None: left unnormalised and,
+    # with `binarize_gripper`, snapped on output to the nearer end of its dataset range.
     gripper_index: int | None = None
+    # [ours] normalise the gripper like the other dimensions.
     normalize_gripper: bool = False
+    # [authors] snap the gripper to the nearer end of its range on output.
     binarize_gripper: bool = True
+    # [LeRobot] the values sent to the env for a gripper at the low / high end of the dataset range; None =
+    # those ends. RLDS data (0 closed, 1 open: the authors' checkpoints, OpenVLA's LIBERO data) evaluated in
+    # LeRobot's LIBERO env (-1 open, +1 closed) needs [1.0, -1.0].
     gripper_env_values: tuple[float, float] | None = None
-
+    # [LeRobot] how each feature type is normalised.
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             # Each backbone normalises its own input (ImageNet for DINO, 0.5/0.5 for SigLIP).
             "VISUAL": NormalizationMode.IDENTITY,
             # MemoryVLA reads only RGB and language; the state passes through untouched.
             "STATE": NormalizationMode.IDENTITY,
-            # 1st/99th percentiles -> [-1, 1], clipped by the preprocessor.
+            # [authors] 1st/99th percentiles -> [-1, 1], clipped by the preprocessor.
             "ACTION": NormalizationMode.QUANTILES,
         }
     )
 
-    # Optimisation.
+    # --- Optimisation ([paper]: AdamW, lr 2e-5, clip 1.0; [authors]: no weight decay, constant lr) -----
+    # [paper] the learning rate (of every parameter group without its own).
     optimizer_lr: float = 2e-5
+    # [LeRobot] AdamW's default.
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    # [LeRobot] AdamW's default.
     optimizer_eps: float = 1e-8
+    # [authors] none.
     optimizer_weight_decay: float = 0.0
+    # [paper] the gradient norm is clipped to this.
     optimizer_grad_clip_norm: float = 1.0
-    vision_lr: float | None = None
-    llm_lr: float | None = None
+    # [LeRobot] the vision backbones' learning rate (None = `optimizer_lr`), named as ACT's
+    # `optimizer_lr_backbone`.
+    optimizer_lr_vision: float | None = None
+    # [LeRobot] the LLM's learning rate (None = `optimizer_lr`).
+    optimizer_lr_llm: float | None = None
+    # [authors] the autocast dtype lerobot-train hands to Accelerate ("bfloat16" for GPUs). Preset.
     dtype: str | None = None
 
+    # [LeRobot] push the trained policy to the hub (`--policy.repo_id`).
     push_to_hub: bool = False
 
     def __post_init__(self) -> None:
@@ -353,21 +334,6 @@ class MemoryVLAConfig(PreTrainedConfig):
                 f"`memory_burn_in` ({self.memory_burn_in}) only fills the memory bank, and memory_type='none' "
                 "has none: set --policy.memory_burn_in=0."
             )
-        if self.memory_keep_first_frame and self.memory_type == "none":
-            raise ValueError(
-                "`memory_keep_first_frame` keeps an entry in the memory bank, and memory_type='none' has none: "
-                "set --policy.memory_keep_first_frame=false."
-            )
-        if self.memory_entry_gradient and self.memory_type == "none":
-            raise ValueError(
-                "`memory_entry_gradient` trains through memory entries, and memory_type='none' has none: "
-                "set --policy.memory_entry_gradient=false."
-            )
-        if self.memory_token_positions and self.memory_type == "none":
-            raise ValueError(
-                "`memory_token_positions` acts in the memory's retrieval, and memory_type='none' has none: "
-                "set --policy.memory_token_positions=false."
-            )
         if self.n_action_steps > self.chunk_size:
             raise ValueError(
                 f"`n_action_steps` ({self.n_action_steps}) cannot exceed `chunk_size` ({self.chunk_size})."
@@ -404,10 +370,6 @@ class MemoryVLAConfig(PreTrainedConfig):
             and (self.llm_name_or_path != preset["llm_name_or_path"])
         ):
             # A user-chosen LM: its architecture comes from its own config.json (local dir or hub).
-            from transformers import AutoConfig
-
-            from .checkpoints import load_pretrained
-
             self.llm_config = load_pretrained(
                 AutoConfig.from_pretrained, self.llm_name_or_path, "LLM config"
             ).to_dict()
@@ -441,8 +403,6 @@ class MemoryVLAConfig(PreTrainedConfig):
     @property
     def cognitive_dim(self) -> int:
         """d_c: the LLM hidden size, i.e. the width of the cognitive token."""
-        from transformers import AutoConfig
-
         return int(AutoConfig.for_model(**self.llm_config).hidden_size)
 
     @property

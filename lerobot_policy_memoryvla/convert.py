@@ -448,7 +448,6 @@ def infer_config(
         inferred["memory_fusion"] = (
             "gate" if "cog_mem_bank.gate_fusion_blocks.proj.weight" in shapes else "add"
         )
-        inferred["memory_token_positions"] = False  # the authors' retrieval reads by content and timestep
     from_run = _from_run_config(checkpoint.config, inferred)
     overrides = {k: v for k, v in inferred.items() if k not in ("llm_config", "action_dim")} | from_run
     assumed = {}

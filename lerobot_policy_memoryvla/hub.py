@@ -1,4 +1,6 @@
-"""Hub helpers: locating checkpoint files (local folder or hub id) and our model card.
+"""Hub helpers, the package's lowest floor (it imports nothing of the package): locating checkpoint files
+(local folder or hub id), loading transformers parts with an error that says where it looked, and our
+model card.
 
 LeRobot's card template only knows its in-tree policies; ``MemoryVLAPolicy.generate_model_card`` uses
 :func:`model_card` instead, so ``--policy.push_to_hub=true`` publishes what the model is, its memory
@@ -11,7 +13,48 @@ import json
 from pathlib import Path
 from typing import Any
 
-from huggingface_hub import ModelCard, ModelCardData
+from huggingface_hub import ModelCard, ModelCardData, constants, hf_hub_download
+from huggingface_hub.errors import RemoteEntryNotFoundError
+
+# The keyword arguments of `from_pretrained` that say where and how to read from the hub.
+HUB_KWARGS = ("revision", "cache_dir", "force_download", "proxies", "token", "local_files_only")
+
+
+def checkpoint_file(name_or_path, filename: str, **hub_kwargs) -> Path | None:
+    """Local path of ``filename`` in a checkpoint folder or hub repository; None when it has no such file."""
+    if Path(name_or_path).is_dir():
+        path = Path(name_or_path) / filename
+        return path if path.is_file() else None
+    try:
+        return Path(hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs))
+    except RemoteEntryNotFoundError:
+        return None
+
+
+def load_pretrained(loader, name_or_path: str, what: str, **kwargs):
+    """``loader(name_or_path, **kwargs)`` (a transformers ``from_pretrained``) with an error that says which
+    path was tried and whether the hub could have been asked, instead of a bare "can't connect"."""
+    try:
+        return loader(name_or_path, **kwargs)
+    except (OSError, ValueError) as error:  # transformers' errors for a bad id, a miss, an empty folder
+        path = Path(name_or_path).expanduser()
+        if path.is_dir():
+            where = f"the local directory {str(path)!r} holds no loadable {what}"
+        elif path.exists():
+            where = f"{str(path)!r} is a file, not a directory"
+        else:
+            where = f"{name_or_path!r} is not a local directory, so it was taken as a hub id"
+        hub = (
+            "the Hugging Face hub is switched off (HF_HUB_OFFLINE=1)"
+            if constants.HF_HUB_OFFLINE
+            else "the Hugging Face hub was not reachable or has no such repository"
+        )
+        raise OSError(
+            f"Could not load the {what} from {name_or_path!r}: {where}, and {hub}. Point it at a local "
+            f"directory written by `save_pretrained` (or a hub snapshot in the cache). "
+            f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
+        ) from error
+
 
 CITATION = """@inproceedings{shi2026memoryvla,
   title     = {MemoryVLA: Perceptual-Cognitive Memory in Vision-Language-Action Models for Robotic Manipulation},
@@ -68,8 +111,6 @@ def model_card(
         "stride (dataset frames per entry)": config.memory_stride,
         "retrieval layers / heads": f"{config.n_retrieval_layers} / {config.memory_num_heads}",
         "timestep encoding": config.memory_timestep_encoding,
-        "token positions in retrieval": config.memory_token_positions,
-        "episode's first frame kept in training banks": config.memory_keep_first_frame,
         "fusion": config.memory_fusion,
         "consolidation": config.memory_consolidation,
         "written to the bank": config.memory_write,

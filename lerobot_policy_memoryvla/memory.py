@@ -171,35 +171,25 @@ class RetrievalBlock(nn.Module):
     def _heads(self, projection: nn.Linear, x: Tensor) -> Tensor:
         return rearrange(projection(x), "b n (h d) -> b h n d", h=self.num_heads)  # [B, H, N, D/H]
 
-    def _queries(self, x: Tensor, positions: Tensor | None) -> Tensor:
-        """[B, H, N, D/H]; positions [N, D] (``memory_token_positions``) place the queries, not the residual."""
-        return self._heads(self.q_proj, x if positions is None else x + positions)
-
-    def attend(
-        self, x: Tensor, keys: Tensor, values: Tensor, mask: Tensor, positions: Tensor | None = None
-    ) -> Tensor:
+    def attend(self, x: Tensor, keys: Tensor, values: Tensor, mask: Tensor) -> Tensor:
         """[B, N, D] what the queries x read from the bank: the cross-attention's output, before the
         residual. keys/values: [B, M, D] the flattened bank; mask: [B, M] bool (True = attend)."""
         q, k, v = (
-            self._queries(x, positions),
+            self._heads(self.q_proj, x),
             self._heads(self.k_proj, keys),
             self._heads(self.v_proj, values),
         )
         attn = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # [B, H, N, D/H]
         return rearrange(attn, "b h n d -> b n (h d)")  # [B, N, D]
 
-    def forward(
-        self, x: Tensor, keys: Tensor, values: Tensor, mask: Tensor, positions: Tensor | None = None
-    ) -> Tensor:
-        x = self.attn_norm(x + self.attend(x, keys, values, mask, positions))  # [B, N, D]
+    def forward(self, x: Tensor, keys: Tensor, values: Tensor, mask: Tensor) -> Tensor:
+        x = self.attn_norm(x + self.attend(x, keys, values, mask))  # [B, N, D]
         return self.ffn_norm(x + self.ffn(x))  # [B, N, D]
 
-    def attention_weights(
-        self, x: Tensor, keys: Tensor, mask: Tensor, positions: Tensor | None = None
-    ) -> Tensor:
+    def attention_weights(self, x: Tensor, keys: Tensor, mask: Tensor) -> Tensor:
         """[B, H, N, M] the attention of the queries x over the bank's M tokens that ``forward`` applies
         inside its fused kernel, computed again for inspection (``probe.MemoryProbe``); rows sum to 1."""
-        q, k = self._queries(x, positions), self._heads(self.k_proj, keys)  # [B, H, N, d], [B, H, M, d]
+        q, k = self._heads(self.q_proj, x), self._heads(self.k_proj, keys)  # [B, H, N, d], [B, H, M, d]
         scores = q @ k.transpose(-1, -2) / q.shape[-1] ** 0.5  # [B, H, N, M]
         return scores.masked_fill(~mask[:, None, None, :], float("-inf")).softmax(dim=-1)
 
@@ -235,11 +225,9 @@ class MemorySpec(ConfigSpec):
     n_retrieval_layers: int
     memory_num_heads: int
     memory_timestep_encoding: bool
-    memory_token_positions: bool
     memory_fusion: str
     memory_consolidation: str
     memory_write: str
-    memory_entry_gradient: bool
 
 
 class MemoryStream(nn.Module):
@@ -253,10 +241,6 @@ class MemoryStream(nn.Module):
         )
         self.gate = GateFusion(dim) if spec.memory_fusion == "gate" else None
         self.timestep_encoder = TimestepEncoder(dim) if spec.memory_timestep_encoding else None
-        # [N, D] each token's place among a frame's N tokens, for queries and keys; zero: the authors' block
-        self.token_positions = (
-            nn.Parameter(torch.zeros(num_tokens, dim)) if spec.memory_token_positions else None
-        )
 
     @property
     def memory_length(self) -> int:
@@ -277,10 +261,6 @@ class MemoryStream(nn.Module):
         keys = entries
         if self.timestep_encoder is not None:
             keys = entries + self.timestep_encoder(bank.timesteps)[:, :, None, :].to(x.dtype)  # [B, L, N, D]
-        positions = None
-        if self.token_positions is not None:
-            positions = self.token_positions.to(x.dtype)  # [N, D]
-            keys = keys + positions  # [B, L, N, D]
         keys = rearrange(keys, "b l n d -> b (l n) d")  # [B, L*N, D]
         values = rearrange(entries, "b l n d -> b (l n) d")  # [B, L*N, D]
         valid = bank.valid
@@ -290,22 +270,17 @@ class MemoryStream(nn.Module):
         mask = repeat(valid, "b l -> b (l n)", n=entries.shape[2])  # [B, L*N]
         h = x
         for block in self.retrieval_blocks:
-            h = block(h, keys, values, mask, positions)  # [B, N, D]
+            h = block(h, keys, values, mask)  # [B, N, D]
         return h
 
     def fuse(self, x: Tensor, retrieved: Tensor, has_history: Tensor) -> Tensor:
         fused = self.gate(x, retrieved) if self.gate is not None else (x + retrieved) / 2
         return torch.where(has_history[:, None, None], fused, x)  # empty history: exactly x
 
-    def _entry(self, x: Tensor) -> Tensor:
-        """What a bank stores of x: detached (the authors' training: history carries no gradient) unless
-        ``entry_gradient``, where a later frame's loss also trains the encoders of the frames it read."""
-        return x if self.spec.memory_entry_gradient else x.detach()
-
     def write(self, bank: MemoryBank, x: Tensor, t: Tensor, write_mask: Tensor) -> MemoryBank:
         """Append x [B, N, D] at timestep t [B] to the rows where write_mask [B] is True, then consolidate."""
         B, L = bank.batch_size, bank.memory_length
-        x = self._entry(x).to(bank.entries.dtype)
+        x = x.detach().to(bank.entries.dtype)  # entries carry no gradient (the authors' training)
         entries = torch.cat([bank.entries, torch.zeros_like(bank.entries[:, :1])], dim=1)  # [B, L+1, N, D]
         times = torch.cat([bank.timesteps, torch.zeros_like(bank.timesteps[:, :1])], dim=1)  # [B, L+1]
         slots = torch.arange(L + 1, device=x.device)
@@ -370,9 +345,7 @@ class MemoryStream(nn.Module):
         first = W - valid.long().sum(1)  # [B] index of the first real frame
         slots = torch.arange(W, device=x.device)
         source = (first[:, None] + slots[None]).clamp(max=W - 1)  # [B, W] frame held by each slot
-        entries = self._entry(x).gather(
-            1, source[:, :, None, None].expand(-1, -1, *x.shape[2:])
-        )  # [B, W, N, D]
+        entries = x.detach().gather(1, source[:, :, None, None].expand(-1, -1, *x.shape[2:]))  # [B, W, N, D]
         times = t.gather(1, source)  # [B, W]
         reader = torch.tensor(frames, device=x.device)  # [S]
         lengths = (reader[None] - first[:, None]).clamp(min=0)  # [B, S] real frames before each reader

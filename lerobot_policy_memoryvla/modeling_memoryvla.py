@@ -99,10 +99,9 @@ class MemoryVLA(nn.Module):
         """Diffusion loss of the supervised frames of B history windows of W frames.
 
         The bank starts empty (or at ``state``, the bank a burn-in built) and is built in temporal order;
-        each frame reads the entries of the frames before it (written detached unless
-        ``memory_entry_gradient``), exactly as W successive inference calls would (the memory's
-        ``forward``: the inference memory step over the frames, or all frames at once when the bank starts
-        empty and cannot consolidate within the window).
+        each frame reads the (detached) entries of the frames before it, exactly as W successive inference
+        calls would (the memory's ``forward``: the inference memory step over the frames, or all frames at
+        once when the bank starts empty and cannot consolidate within the window).
 
         Args:
             p: [B, W, N_p, d_p] and c: [B, W, 1, d_c] working-memory tokens of every frame.
@@ -432,8 +431,8 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         """Parameter groups: vision backbones and LLM get their own learning rate when configured."""
         cognition = self.model.cognition
         groups = [
-            (list(cognition.vision_backbone.parameters()), self.config.vision_lr),
-            (list(cognition.llm.parameters()), self.config.llm_lr),
+            (list(cognition.vision_backbone.parameters()), self.config.optimizer_lr_vision),
+            (list(cognition.llm.parameters()), self.config.optimizer_lr_llm),
         ]
         grouped = {id(p) for params, _ in groups for p in params}
         groups.append(([p for p in self.parameters() if id(p) not in grouped], None))

@@ -156,21 +156,3 @@ PRESETS: dict[str, dict[str, Any]] = {
         "dtype": "float32",
     },
 }
-
-
-def resized_llama(llm_config: dict[str, Any], layers: int, width: int) -> dict[str, Any]:
-    """``llm_config`` (a random-init LLaMA of the ``cpu`` or ``tiny`` preset) with ``layers`` layers of
-    ``width``: heads of the same size (half as many key/value heads), an MLP twice the width, and the
-    init std scaled as 1/sqrt(width) (see _TINY_LLAMA's comment)."""
-    head_dim = llm_config["hidden_size"] // llm_config["num_attention_heads"]
-    if width % (2 * head_dim):
-        raise ValueError(f"width must be a multiple of twice the head size {head_dim}; got {width}")
-    return {
-        **llm_config,
-        "num_hidden_layers": layers,
-        "hidden_size": width,
-        "intermediate_size": 2 * width,
-        "num_attention_heads": width // head_dim,
-        "num_key_value_heads": width // head_dim // 2,
-        "initializer_range": llm_config["initializer_range"] * (llm_config["hidden_size"] / width) ** 0.5,
-    }

@@ -144,8 +144,8 @@ class MemoryProbe:
     def _on_read(self, name: str, module, args, output) -> None:
         if self._pending is None:
             return
-        x, keys, _, mask, positions = args
-        weights = module.attention_weights(x, keys, mask, positions)  # [B, H, N, L*n]
+        x, keys, _, mask = args
+        weights = module.attention_weights(x, keys, mask)  # [B, H, N, L*n]
         length = self._pending["before"][name].memory_length
         self._pending["attention"][name].append(rearrange(weights, "b h q (l n) -> b h q l n", l=length))
 

@@ -13,6 +13,7 @@ the tokenizer's source (hub or local directory) again.
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import math
 from dataclasses import dataclass, field
@@ -40,13 +41,14 @@ from lerobot.utils.constants import (
     POLICY_POSTPROCESSOR_DEFAULT_NAME,
     POLICY_PREPROCESSOR_DEFAULT_NAME,
 )
+from safetensors.torch import load_file
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers
 from torch import Tensor
 from torchvision.transforms import InterpolationMode
 from transformers import AutoTokenizer, PreTrainedTokenizerFast
 
-from .checkpoints import load_pretrained, saved_prompt_tokenizer
 from .configuration_memoryvla import AUGMENT_CROP_AREA, MemoryVLAConfig
+from .hub import checkpoint_file, load_pretrained
 from .validation import check_camera_image
 
 PROMPT_TEMPLATE = "In: What action should the robot take to {}?\nOut: "
@@ -490,3 +492,18 @@ def make_memoryvla_pre_post_processors(
         output_steps.append(MemoryVLABinarizeGripperStep(index=gripper, low=low, high=high, outputs=outputs))
     output_steps.append(steps.to_cpu)
     return make_policy_processor_pipelines(input_steps, output_steps)
+
+
+def saved_prompt_tokenizer(checkpoint: str, max_length: int) -> MemoryVLAPromptTokenizerStep:
+    """The prompt tokenizer stored in a MemoryVLA checkpoint's preprocessor (folder or hub id): a
+    converted VLM brings the tokenizer it was trained with."""
+    spec_file = checkpoint_file(checkpoint, f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json")
+    steps = json.loads(Path(spec_file).read_text())["steps"] if spec_file else []
+    name = MemoryVLAPromptTokenizerStep._registry_name
+    step = next((s for s in steps if s.get("registry_name") == name and "state_file" in s), None)
+    state_file = checkpoint_file(checkpoint, step["state_file"]) if step else None
+    if state_file is None:
+        raise FileNotFoundError(f"{checkpoint!r} has no saved {name!r} step to take the tokenizer from.")
+    tokenizer = MemoryVLAPromptTokenizerStep(max_length=max_length)
+    tokenizer.load_state_dict(load_file(state_file))
+    return tokenizer

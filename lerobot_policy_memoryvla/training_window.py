@@ -99,20 +99,6 @@ def memory_timesteps(frame: Tensor, config: MemoryVLAConfig) -> Tensor:
     return ((frame[:, None] + offsets) / config.memory_stride).float()
 
 
-def keep_first_frame(valid: Tensor, timesteps: Tensor, frame: Tensor, config: MemoryVLAConfig) -> None:
-    """``memory_keep_first_frame``, in place: in each sample whose loaded frames reach back past the
-    episode's start without landing on its first frame, the latest padded slot (which holds that first
-    frame: LeRobot repeats it into the padding) becomes real, at timestep 0.
-    valid, timesteps: [B, F]; frame: [B] the sample's frame index in its episode."""
-    offsets = torch.tensor(config.observation_delta_indices, device=frame.device, dtype=frame.dtype)  # [F]
-    slot_frame = frame[:, None] + offsets  # [B, F] frame index of each slot, < 0 for padding
-    padded = (~valid).sum(1)  # [B] the padded slots come first: offsets increase
-    keep = (padded > 0) & ~(slot_frame == 0).any(1)  # [B]
-    rows = keep.nonzero().squeeze(1)  # [K]
-    valid[rows, padded[rows] - 1] = True
-    timesteps[rows, padded[rows] - 1] = 0.0
-
-
 def augment_windows(images: Tensor, scope: str = "window") -> Tensor:
     """The paper's training augmentation, drawn once per window and applied to all of its frames
     (``scope="window"``) or drawn for every frame (``scope="frame"``).
@@ -215,14 +201,11 @@ def training_windows(
     if config.action_padding == "neutral":  # the preprocessor filled them: supervise every step
         action_pad = torch.zeros_like(action_pad)
     supervised = [H + k for k in config.supervised_positions]  # in the loaded frames
-    weights = loss_weights(config, frame, rows, episodes, valid[:, supervised])  # kept first frames get none
-    timesteps = memory_timesteps(frame, config)  # [B, F]
-    if config.memory_keep_first_frame:
-        keep_first_frame(valid, timesteps, frame, config)
+    weights = loss_weights(config, frame, rows, episodes, valid[:, supervised])
     return TrainingWindows(
         images=images,
         valid=valid,
-        timesteps=timesteps,
+        timesteps=memory_timesteps(frame, config),  # [B, F]
         chunks=actions[:, chunk_index],  # [B, S, T, A]
         chunk_pad=action_pad.to(actions.device)[:, chunk_index],  # [B, S, T]
         weights=weights,

@@ -2,7 +2,7 @@
 
     accelerate launch --config_file configs/accelerate/fsdp_8gpu.yaml --num_processes=2 \
         --fsdp_sync_module_states=false --fsdp_cpu_ram_efficient_loading=false \
-        tests/fsdp_train.py OUTPUT [--policy.<field>=<value> ...]
+        tests/fsdp_train.py OUTPUT VARIANTS_JSON   # {"name": {"<field>": <value>, ...}, ...}
 
 Accelerate turns FSDP on only for GPUs. On the CPU this script does what lerobot-train and Accelerate do
 there, in the same order: an Accelerator (gloo) with bf16 mixed precision (lerobot-train's mapping of
@@ -11,9 +11,10 @@ there, in the same order: an Accelerator (gloo) with bf16 mixed precision (lerob
 the Accelerator's, then ``FullyShardedDataParallel`` with the arguments of ``Accelerator.prepare_model``.
 Accelerate refuses ``sync_module_states`` on the CPU, so every rank builds the same weights from one seed.
 
-Each rank runs two training steps (forward, backward) on the same batch and writes ``OUTPUT/rank<i>.json``:
-the losses, the mixed precision FSDP wrapped the policy with, and the dtype of every floating buffer of the
-LLM during its forward.
+For each variant (the policy fields it overrides), one after the other in the same launch, each rank runs two
+training steps (forward, backward) on the same batch; it writes ``OUTPUT/rank<i>.json``: per variant the
+losses, the mixed precision FSDP wrapped the policy with, and the dtype of every floating buffer of the LLM
+during its forward.
 """
 
 import json
@@ -29,8 +30,13 @@ from torch.distributed.fsdp import FullyShardedDataParallel
 from helpers import make_config, make_policy, prepared, training_batch
 
 
-def main(output: Path, overrides: dict) -> None:
+def main(output: Path, variants: dict[str, dict]) -> None:
     accelerator = Accelerator(cpu=True, mixed_precision="bf16")
+    results = {name: train(accelerator, overrides) for name, overrides in variants.items()}
+    (output / f"rank{accelerator.process_index}.json").write_text(json.dumps(results))
+
+
+def train(accelerator: Accelerator, overrides: dict) -> dict:
     plugin = FullyShardedDataParallelPlugin()  # from the FSDP_* variables the launcher set
     plugin.set_mixed_precision("bf16")  # as AcceleratorState does for --mixed_precision on GPUs
     AcceleratorState().fsdp_plugin = plugin
@@ -59,10 +65,8 @@ def main(output: Path, overrides: dict) -> None:
             loss, _ = model(batch)
         loss.backward()
         losses.append(float(loss))
-    result = {"losses": losses, "mixed_precision": str(model.mixed_precision), "llm_buffers": buffers}
-    (output / f"rank{accelerator.process_index}.json").write_text(json.dumps(result))
+    return {"losses": losses, "mixed_precision": str(model.mixed_precision), "llm_buffers": buffers}
 
 
 if __name__ == "__main__":
-    overrides = dict(arg[len("--policy.") :].split("=", 1) for arg in sys.argv[2:])
-    main(Path(sys.argv[1]), {k: int(v) if v.isdigit() else v for k, v in overrides.items()})
+    main(Path(sys.argv[1]), json.loads(sys.argv[2]))

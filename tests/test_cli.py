@@ -53,6 +53,8 @@ def test_lerobot_train_saves_and_resumes(tmp_path, schema):
     } <= files
     assert any("prompt_tokenizer" in f for f in files)  # the tokenizer travels with the checkpoint
     assert json.loads((model_dir / "config.json").read_text())["type"] == "memoryvla"
+    if schema != "libero":
+        return  # resuming reads the checkpoint, not the dataset's schema: once is enough
     result = run(
         str(BIN / "lerobot-train"),
         f"--config_path={model_dir / 'train_config.json'}",

@@ -1,5 +1,6 @@
 """MemoryVLAConfig: presets, validation, history-window delta indices, paper-size parameter counts."""
 
+import inspect
 import json
 import re
 import subprocess
@@ -30,6 +31,29 @@ def test_defaults_follow_the_paper():
     assert config.push_to_hub is False
 
 
+def test_every_field_says_where_it_comes_from():
+    """Each field MemoryVLAConfig declares has a comment of its own right above it (draccus shows it as the
+    field's --help) that opens with its origin; the groups have headers, as LeRobot's ACT and pi05 do."""
+    source = inspect.getsource(MemoryVLAConfig).splitlines()
+    own = MemoryVLAConfig.__annotations__
+    untagged, headers = [], [line for line in source if line.strip().startswith("# --- ")]
+    for i, line in enumerate(source):
+        match = re.match(r"    (\w+): ", line)
+        if not match or match.group(1) not in own:
+            continue
+        j = i - 1
+        while (
+            j > 0 and source[j - 1].strip().startswith("#") and not source[j - 1].strip().startswith("# ---")
+        ):
+            j -= 1  # to the first line of the comment block above the field
+        if not source[i - 1].strip().startswith("#") or not re.match(
+            r"\s*# \[(paper|authors|LeRobot|ours)\]", source[j]
+        ):
+            untagged.append(match.group(1))
+    assert len(own) > 60 and untagged == []
+    assert len(headers) >= 8
+
+
 @pytest.mark.parametrize("preset", sorted(PRESETS))
 def test_presets_fill_only_unset_fields(preset):
     config = MemoryVLAConfig(preset=preset, device="cpu", dit_depth=3)
@@ -37,40 +61,6 @@ def test_presets_fill_only_unset_fields(preset):
     for name, value in PRESETS[preset].items():
         if name != "dit_depth":
             assert getattr(config, name) == value
-
-
-def test_a_resized_llama_keeps_the_head_size_and_a_wide_llm_reaches_the_policy_through_the_cli():
-    import draccus
-
-    from benchmarks.mikasa.memory_vs_none import variant_settings
-    from lerobot_policy_memoryvla.presets import resized_llama
-
-    cpu = PRESETS["cpu"]["llm_config"]
-    assert resized_llama(cpu, 2, 64) == cpu  # its own size: unchanged, init std included
-    wide = resized_llama(cpu, 4, 128)
-    assert (wide["num_hidden_layers"], wide["num_attention_heads"], wide["num_key_value_heads"]) == (4, 8, 4)
-    assert wide["initializer_range"] == pytest.approx(cpu["initializer_range"] / 2**0.5)
-    with pytest.raises(ValueError, match="multiple of twice the head size 16; got 72"):
-        resized_llama(cpu, 2, 72)
-    # the benchmark variants pass it as --policy.llm_config; its floats must survive draccus' YAML
-    for variant, memory_type, heads, entry_gradient in (
-        ("memory + 4 heads + LLM 2 x 128", "both", 4, False),
-        ("no memory + LLM 2 x 128", "none", 1, False),
-        ("memory + 4 heads + entry gradient + LLM 2 x 128", "both", 4, True),
-    ):
-        settings = variant_settings(variant, 10, None, {})
-        policy_args = [
-            a.replace("--policy.", "--") for a in settings.arguments() if a.startswith("--policy.")
-        ]
-        config = draccus.parse(MemoryVLAConfig, args=[a for a in policy_args if not a.startswith("--type=")])
-        assert config.llm_config == resized_llama(cpu, 2, 128), variant
-        read = (
-            config.cognitive_dim,
-            config.memory_type,
-            config.memory_num_heads,
-            config.memory_entry_gradient,
-        )
-        assert read == (128, memory_type, heads, entry_gradient), variant
 
 
 def test_saved_config_round_trips(tmp_path):
@@ -98,9 +88,6 @@ def test_saved_config_round_trips(tmp_path):
         ({"dit_num_heads": 3}, "dit_hidden_size"),
         ({"memory_num_heads": 3}, "memory_num_heads"),
         ({"memory_stride": 0}, "memory_stride"),
-        ({"memory_type": "none", "memory_entry_gradient": True}, "memory_entry_gradient"),
-        ({"memory_type": "none", "memory_token_positions": True}, "memory_token_positions"),
-        ({"memory_type": "none", "memory_keep_first_frame": True}, "memory_keep_first_frame"),
         ({"llm_config": {"hidden_size": 8}}, "model_type"),
     ],
 )

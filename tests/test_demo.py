@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.study import Clock, TrainSettings, evaluate, train
 from lerobot_policy_memoryvla.envs import MemorySuiteEnv, record
-from lerobot_policy_memoryvla.experiment import Clock, TrainSettings, evaluate, train
 
 ROOT = Path(__file__).parents[1]
 
@@ -63,7 +63,8 @@ def test_demo_script_end_to_end(tmp_path):
     output = tmp_path / "demo"
     command = [
         sys.executable,
-        str(ROOT / "examples" / "memory_demo.py"),
+        "-m",
+        "examples.memory_demo",  # from the repository root, as `make demo` runs it
         "--output",
         str(output),
         "--episodes",
@@ -74,16 +75,18 @@ def test_demo_script_end_to_end(tmp_path):
         "2",
         "--eval-episodes",
         "2",
+        "--eval-seeds",
+        "2",  # of the demo's three: two still pool; each seed is one more lerobot-eval per variant
     ]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    result = subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     rows = json.loads((output / "results.json").read_text())
     row = rows[0]
     assert row["task"] == "ShellGame" and abs(row["chance"] - 100 / 3) < 1e-6
-    for variant in ("memory", "no memory"):  # three evaluation seeds of 2 episodes, pooled
-        assert row[variant]["episodes"] == 6 and len(row[variant]["per_seed"]) == 3
+    for variant in ("memory", "no memory"):  # two evaluation seeds of 2 episodes, pooled
+        assert row[variant]["episodes"] == 4 and len(row[variant]["per_seed"]) == 2
         low, high = row[variant]["interval"]
-        assert 0 <= low <= row[variant]["success"] <= high <= 100 and high - low > 20  # n=6: wide
+        assert 0 <= low <= row[variant]["success"] <= high <= 100 and high - low > 20  # n=4: wide
     assert row["no memory, ensemble"]["episodes"] == row["no memory, whole chunk"]["episodes"] == 2
     assert (output / "results.png").stat().st_size > 0
     assert "with memory" in result.stdout and "results.png" in result.stdout

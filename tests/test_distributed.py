@@ -69,17 +69,16 @@ def test_two_cpu_processes_train_as_one_job_with_identical_weights(tmp_path):
     assert (tmp_path / "eval" / "eval_info.json").exists()
 
 
+# Every memory path through the wrapped modules, in one launch (each launch costs two process starts).
+FSDP_VARIANTS = {
+    "windows read at once": {"memory_burn_in": 0},
+    "burn-in": {"memory_burn_in": 2},  # then the scan
+    "no memory": {"memory_type": "none"},  # no memory streams at all
+}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "options",
-    [
-        ["--policy.memory_burn_in=0"],  # every window read at once
-        ["--policy.memory_burn_in=2"],  # a burn-in, then the scan
-        ["--policy.memory_type=none"],  # no memory streams at all
-    ],
-    ids=["windows read at once", "burn-in", "no memory"],
-)
-def test_fsdp_trains_with_every_memory_path_and_keeps_buffers_and_reductions_in_fp32(tmp_path, options):
+def test_fsdp_trains_with_every_memory_path_and_keeps_buffers_and_reductions_in_fp32(tmp_path):
     """Two gloo ranks wrapped by FSDP with the committed config (tests/fsdp_train.py does what Accelerate
     does on GPUs): every memory path runs through the wrapped modules' forwards, the config's wrap classes
     exist with every memory type, and bf16 FSDP keeps LLaMA's rotary frequencies and the gradient
@@ -93,17 +92,19 @@ def test_fsdp_trains_with_every_memory_path_and_keeps_buffers_and_reductions_in_
         "--fsdp_cpu_ram_efficient_loading=false",
         str(ROOT / "tests" / "fsdp_train.py"),
         str(tmp_path),
-        *options,
+        json.dumps(FSDP_VARIANTS),
     )
     ranks = [json.loads((tmp_path / f"rank{i}.json").read_text()) for i in range(2)]
-    for rank in ranks:
-        assert all(torch.isfinite(torch.tensor(rank["losses"])))
-        assert (
-            "param_dtype=torch.bfloat16, reduce_dtype=torch.float32, buffer_dtype=torch.float32"
-            in (rank["mixed_precision"])
-        )
-        assert rank["llm_buffers"]["rotary_emb.inv_freq"] == "torch.float32"
-    assert ranks[0]["losses"] == ranks[1]["losses"]  # same weights and batch on both ranks
+    for variant in FSDP_VARIANTS:
+        for rank in ranks:
+            result = rank[variant]
+            assert all(torch.isfinite(torch.tensor(result["losses"]))), variant
+            assert (
+                "param_dtype=torch.bfloat16, reduce_dtype=torch.float32, buffer_dtype=torch.float32"
+                in result["mixed_precision"]
+            ), variant
+            assert result["llm_buffers"]["rotary_emb.inv_freq"] == "torch.float32", variant
+        assert ranks[0][variant]["losses"] == ranks[1][variant]["losses"], variant  # same weights and batch
 
 
 def test_the_loss_depends_on_the_batch_not_on_how_it_is_split():

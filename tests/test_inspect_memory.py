@@ -11,9 +11,9 @@ import torch
 from einops import rearrange
 from PIL import Image
 
+from benchmarks.study import Clock, TrainSettings, train
 from helpers import episode, make_policy, noise_for, rollout
 from lerobot_policy_memoryvla.envs import MemorySuiteEnv, record
-from lerobot_policy_memoryvla.experiment import Clock, TrainSettings, train
 from lerobot_policy_memoryvla.memory import RetrievalBlock
 from lerobot_policy_memoryvla.probe import MemoryProbe, StreamRead, entry_spans
 

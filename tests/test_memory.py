@@ -170,27 +170,6 @@ def test_timestep_encoding_changes_retrieval_only_when_enabled():
     assert make_stream(memory_timestep_encoding=False).timestep_encoder is None
 
 
-def test_token_positions_start_as_the_authors_block_and_let_a_query_read_by_place():
-    entries = torch.randn(1, N, D)
-    same = torch.randn(1, 1, D).expand(1, N, D)  # N queries alike in content, at N places
-    plain, placed = make_stream(), make_stream(memory_token_positions=True)
-    assert plain.token_positions is None and placed.token_positions.shape == (N, D)
-    placed.load_state_dict({**plain.state_dict(), "token_positions": placed.token_positions})
-    bank = filled_bank(plain, entries, [0])
-    # zero at init: exactly the block without positions
-    torch.testing.assert_close(placed.retrieve(bank, same), plain.retrieve(bank, same))
-    # without places, queries alike in content read alike; with them, each place reads its own
-    assert torch.allclose(plain.retrieve(bank, same), plain.retrieve(bank, same)[:, :1].expand(1, N, D))
-    with torch.no_grad():
-        placed.token_positions.normal_()
-    read = placed.retrieve(bank, same)  # [1, N, D]
-    assert not torch.allclose(read, read[:, :1].expand(1, N, D))
-    # and the embedding trains from zero
-    placed.token_positions.data.zero_()
-    placed.read(bank, torch.randn(1, N, D)).square().sum().backward()
-    assert placed.token_positions.grad.abs().sum() > 0
-
-
 def test_gate_starts_near_half_and_add_fusion_averages():
     stream = make_stream(memory_fusion="gate")
     x, h = torch.randn(2, N, D), torch.randn(2, N, D)
@@ -228,13 +207,11 @@ def test_history_carries_no_gradient():
 
 
 @pytest.mark.parametrize("parallel", [True, False])
-@pytest.mark.parametrize("entry_gradient", [False, True])
-def test_a_later_frames_loss_reaches_an_earlier_frames_tokens_only_with_entry_gradient(
-    entry_gradient, parallel
-):
-    """Through the scan (merging, capacity 2 < 3 frames) and through the windows read at once."""
+def test_a_later_frames_loss_does_not_reach_an_earlier_frames_tokens(parallel):
+    """Entries are detached (the authors' training), through the scan (merging, capacity 2 < 3 frames) and
+    through the windows read at once."""
     torch.manual_seed(0)
-    settings = spec(memory_length=4 if parallel else 2, memory_entry_gradient=entry_gradient)
+    settings = spec(memory_length=4 if parallel else 2)
     memory = PerceptualCognitiveMemory(D, N, 2 * D, "both", settings)
     p = torch.randn(1, 3, N, D, requires_grad=True)
     c = torch.randn(1, 3, 1, 2 * D, requires_grad=True)
@@ -243,9 +220,8 @@ def test_a_later_frames_loss_reaches_an_earlier_frames_tokens_only_with_entry_gr
     read_p, read_c, _ = memory(None, p, c, t, valid, [2])
     (read_p.sum() + read_c.sum()).backward()  # the last frame's output only
     for tokens in (p, c):
-        earlier = tokens.grad[:, :2].abs().sum()
-        assert (earlier > 0) == entry_gradient
-        assert tokens.grad[:, 2].abs().sum() > 0  # its own tokens always
+        assert tokens.grad[:, :2].abs().sum() == 0
+        assert tokens.grad[:, 2].abs().sum() > 0  # its own tokens
 
 
 @pytest.mark.parametrize("memory_type", ["both", "cognitive", "perceptual", "none"])

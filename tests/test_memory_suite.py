@@ -212,8 +212,8 @@ def test_the_recorder_stores_each_episode_s_own_instruction(tmp_path):
 
 
 def test_wilson_interval_and_the_chunk_leak_check():
+    from benchmarks.study import wilson_interval
     from lerobot_policy_memoryvla.envs.memory_suite import check_no_chunk_leak
-    from lerobot_policy_memoryvla.experiment import wilson_interval
 
     low, high = wilson_interval(50, 100)
     assert abs(low - 40.4) < 0.1 and abs(high - 59.6) < 0.1  # the textbook 95% interval of 50/100

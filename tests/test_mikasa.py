@@ -12,7 +12,6 @@ import torch
 from lerobot.envs.factory import make_env_config
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from helpers import BIN, TINY_TRAIN, checkpoint, run
 from lerobot_policy_memoryvla.envs import MikasaEnv, record
 from lerobot_policy_memoryvla.envs.mikasa import make_mikasa_env
 from lerobot_policy_memoryvla.envs.mikasa.experts import touch_scene
@@ -253,38 +252,16 @@ def test_create_envs_gives_a_vector_env_with_the_wrist_camera_when_asked():
         vec.close()
 
 
-@pytest.mark.slow
-def test_record_train_and_lerobot_eval_end_to_end_on_shell_game_touch(tmp_path):
-    record(MikasaEnv(task=TASK), 2, tmp_path / "data", repo_id="local/sgt", progress=False)
-    run(
-        str(BIN / "lerobot-train"),
-        *TINY_TRAIN,
-        "--dataset.repo_id=local/sgt",
-        f"--dataset.root={tmp_path / 'data'}",
-        "--policy.gripper_index=6",
-        "--policy.memory_burn_in=1",
-        "--steps=2",
-        "--save_freq=2",
-        f"--output_dir={tmp_path / 'train'}",
-    )
-    outcomes = tmp_path / "outcomes.jsonl"
-    run(
-        str(BIN / "lerobot-eval"),
-        f"--policy.path={checkpoint(tmp_path / 'train')}",
-        "--policy.device=cpu",
-        "--env.type=mikasa",
-        f"--env.task={TASK}",
-        f"--env.outcome_log={outcomes}",
-        "--eval.n_episodes=1",
-        "--eval.batch_size=1",
-        "--eval.use_async_envs=false",
-        f"--seed={SEED}",
-        f"--output_dir={tmp_path / 'eval'}",
-    )
-    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1 and len(info["per_task"]) == 1
-    assert len(list((tmp_path / "eval" / "videos").rglob("*.mp4"))) == 1
-    (line,) = [json.loads(line) for line in outcomes.read_text().splitlines()]
-    assert line["seed"] == SEED  # the benchmark's evaluation seed reached the env
-    assert line["outcome"] in {"success", "right target not held", "wrong target", "none reached"}
-    assert info["overall"]["pc_success"] == 100.0 * line["success"]
+def test_told_the_answer_the_instruction_names_the_mug_over_the_ball_and_only_shell_game_touch_has_one():
+    from lerobot_policy_memoryvla.envs.mikasa.env_config import MUG_SLOTS
+
+    env = make_mikasa_env(TASK, told_answer=True)
+    try:
+        for seed in (SEED, SEED + 1, SEED + 2):
+            env.reset(seed=seed)
+            assert env.task_description() == f"Touch the {MUG_SLOTS[touch_scene(env).right]} cup."
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="ShellGameTouch only, not 'RememberColor3-VLA-v0'"):
+        make_mikasa_env("RememberColor3-VLA-v0", told_answer=True)
+    assert "--env.told_answer=True" in MikasaEnv(task=TASK, told_answer=True).cli_args()

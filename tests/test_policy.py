@@ -332,7 +332,7 @@ def test_augmentation_is_shared_by_the_frames_of_a_window():
 
 
 def test_optimizer_groups_and_freezing():
-    policy = make_policy(vision_lr=1e-6, freeze_llm=True)
+    policy = make_policy(optimizer_lr_vision=1e-6, freeze_llm=True)
     groups = policy.get_optim_params()
     assert [g.get("lr") for g in groups] == [1e-6, None]
     params = {id(p) for g in groups for p in g["params"]}

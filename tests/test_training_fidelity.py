@@ -129,33 +129,6 @@ def test_burn_in_frames_reach_the_vlm_without_gradients_and_padding_never():
     loss.backward()
 
 
-def test_keep_first_frame_adds_the_episode_start_to_banks_that_miss_it():
-    """Stride 4, 3 burn-in + 3 window slots (offsets -20 ... 0): samples at frames 2 and 13 reach back past
-    the start without landing on frame 0, the one at 8 lands on it, the one at 30 does not reach back."""
-    kwargs = {"memory_window": 3, "memory_burn_in": 3, "augment_images": False}
-    frames, lengths = [2, 8, 13, 30], [40] * 4
-    config = make_config(memory_window=6)
-    offsets = make_config(memory_window=3, memory_burn_in=3).observation_delta_indices
-    pad = torch.tensor(frames)[:, None] + torch.tensor(offsets) < 0  # [4, 6] as LeRobot flags it
-    windows = {}
-    for keep in (False, True):
-        policy = make_policy(**kwargs, memory_keep_first_frame=keep).eval()
-        batch = prepared(policy, training_batch(config, batch_size=4))
-        batch[f"{IMAGE_KEY}_is_pad"] = pad
-        windows[keep] = policy.training_windows(with_episodes(policy, batch, frames, lengths))
-        calls = count_vlm_frames(policy)
-        _, info = policy.forward(batch)
-        assert info["vlm_frames"] == int(windows[keep].valid.sum()) == sum(n for n, _ in calls)
-    off, on = windows[False], windows[True]
-    assert torch.equal(off.valid, ~pad)
-    kept = torch.zeros_like(pad)
-    kept[0, 4] = kept[2, 1] = True  # the latest padded slot of the rows at frames 2 and 13
-    assert torch.equal(on.valid, ~pad | kept)
-    assert on.timesteps[kept].tolist() == [0.0, 0.0]
-    torch.testing.assert_close(on.timesteps[~kept], off.timesteps[~kept])
-    assert on.weights[0, 1] == 0 and torch.equal(on.weights, off.weights)  # kept frames are not supervised
-
-
 def test_burn_in_bank_consolidates_like_inference_and_feeds_the_window():
     """Training with a burn-in reads what H + W successive memory steps (the inference memory step) read:
     with H + W > L the bank overflows and merges before the window's frames read it."""

@@ -13,9 +13,9 @@ Not part of CI (about 10 CPU-minutes per variant).
 from __future__ import annotations
 
 from benchmarks.harness import study_parser
+from benchmarks.study import Study, TrainSettings, evaluate, interval_cell, pooled
 from lerobot_policy_memoryvla.envs import MemorySuiteEnv
 from lerobot_policy_memoryvla.envs.memory_suite import TASKS, check_no_chunk_leak
-from lerobot_policy_memoryvla.experiment import Study, TrainSettings, evaluate, interval_cell, pooled
 
 # name -> memory_type and policy overrides on top of the base (memory both, gate, merge, timestep encoding on).
 VARIANTS: dict[str, tuple[str, dict[str, str]]] = {

@@ -28,9 +28,9 @@ import time
 from dataclasses import replace
 
 from benchmarks.harness import study_parser
+from benchmarks.study import Study, TrainSettings, evaluate, interval_cell, pooled
 from lerobot_policy_memoryvla.envs import MemorySuiteEnv
 from lerobot_policy_memoryvla.envs.memory_suite import check_no_chunk_leak
-from lerobot_policy_memoryvla.experiment import Study, TrainSettings, evaluate, interval_cell, pooled
 
 WINDOW, CALL_EVERY, BANK = 2, 2, 2  # memory_window, n_action_steps (= memory_stride), memory_length
 VARIANTS = {"window only": 0, "burn-in (4 frames)": 4}  # name -> memory_burn_in

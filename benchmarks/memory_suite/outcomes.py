@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 
 from benchmarks.harness import load_checkpoint, policy_batch
+from benchmarks.study import wilson_interval
 from lerobot_policy_memoryvla.envs.memory_suite import TASKS, make_memory_env
-from lerobot_policy_memoryvla.experiment import wilson_interval
 
 OUTCOMES = ("success", "wrong object", "out of time")
 

@@ -21,9 +21,9 @@ import numpy as np
 import torch
 
 from benchmarks.harness import results_path, write_results
+from benchmarks.study import wilson_interval
 from lerobot_policy_memoryvla.envs.mikasa.experts import Reached, expert_action
 from lerobot_policy_memoryvla.envs.mikasa.suite import simulator
-from lerobot_policy_memoryvla.experiment import wilson_interval
 
 FIRST_SEED = 4242424242  # the benchmark's evaluation seed
 TASKS = "ShellGameTouch-VLA-v0,InterceptMedium-VLA-v0,RememberColor3-VLA-v0,RememberColor5-VLA-v0,RememberColor9-VLA-v0"

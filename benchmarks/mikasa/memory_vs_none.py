@@ -7,56 +7,45 @@ with ``memory_type=both`` (history windows with a burn-in that reaches back to t
 burn-in, which it cannot use), then lerobot-eval each checkpoint in ``--env.type=mikasa`` on the
 benchmark's seeds (from 4242424242: the first 50 are the official protocol's 50) and on seeds far from them
 (from 7,000,000: nothing is tuned to the evaluation seeds). Prints a table with 95% Wilson intervals,
-chance, the expert's rate, the paper's MemoryVLA and pi0 numbers, and the failure breakdown (the right
-target reached first but not held / a wrong target reached first / none reached). Writes
-results/<name>.{json,md,png}. Resumable: a dataset, checkpoint or evaluation already in ``--output`` is
-reused (a checkpoint trained for fewer than ``--steps`` is trained on to them), so two processes
-(``--variants memory`` and ``--variants "no memory"``, ``--threads 1``) can train side by side before a
-last run with both writes the table. ``--vision-lr`` trains the vision backbones at
-their own lr (``--policy.vision_lr``) on the same demonstrations, in rows of their own.
-``--more-episodes M`` adds M demonstrations to the ``--episodes`` from seed 0, recorded in parts of
-``--part-episodes`` (from seeds 1000, 2000, ..., skipping the probes' 5000-5999; ``--record-processes`` of
-them at a time) and merged by LeRobot's ``merge_datasets``; its rows are named by the merged count
-("..., 400 demonstrations").
+chance, the expert's rate, the paper's MemoryVLA and pi0 numbers, the failure breakdown (the right target
+reached first but not held / a wrong target reached first / none reached) and the success on the episodes
+whose cue outlasts the first model call's actions (no head start from seeing the cue). Writes
+results/<name>.{json,md,png}.
+
+``--told`` (ShellGameTouch): the demonstrations and the evaluation name the mug that hides the ball in every
+instruction (``--env.told_answer=true``), so nothing needs remembering; its rows bound what a perfect
+memory of the cue could give the same preset, camera, data and budget. ``--camera wrist`` reads the hand
+camera instead of the base camera (not the paper's input); ``--vision-lr`` trains the vision backbones at
+their own lr (``--policy.optimizer_lr_vision``). Each setting has rows of its own.
+
+Resumable: a dataset, checkpoint or evaluation already in ``--output`` is reused (a checkpoint trained for
+fewer than ``--steps`` is trained on to them), so two processes (``--variants memory`` and ``--variants "no
+memory"``, ``--threads 1``) can train side by side before a last run with both writes the table.
 
     python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--camera wrist]
-        [--vision-lr 1e-4] [--more-episodes 200 --record-processes 2] [--output outputs/mikasa]
+        [--vision-lr 1e-4] [--told] [--episodes 200] [--output outputs/mikasa]
 
-Needs ``make mikasa``. Not part of CI: tens of minutes of training per variant on a 2-core CPU.
+Needs ``make mikasa``. Not part of CI at this size (tens of minutes of training per variant on a 2-core
+CPU); its end-to-end test runs it at smoke size.
 """
 
 from __future__ import annotations
 
 import json
 from collections import Counter
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
-import yaml
 from lerobot.utils.constants import OBS_IMAGES
 
 from benchmarks.harness import study_parser
+from benchmarks.study import Clock, Study, TrainSettings, bar_plot, evaluate, interval_cell, pooled, run_tag
 from lerobot_policy_memoryvla.envs import MikasaEnv
 from lerobot_policy_memoryvla.envs.mikasa.env_config import OUTCOMES
-from lerobot_policy_memoryvla.experiment import (
-    Clock,
-    Study,
-    TrainSettings,
-    bar_plot,
-    evaluate,
-    pooled,
-    run_tag,
-)
-from lerobot_policy_memoryvla.presets import PRESETS, resized_llama
 
 EVAL_SEED = 4242424242  # the evaluation seed of the Mikasa-Robo benchmark's protocol
 FAR_SEED = 7_000_000  # seeds far from the benchmark's and the demonstrations'
 RECORD_SEED = 0  # the first seed of the recorded demonstrations
-# --more-episodes are recorded in parts, each from a multiple of SEED_BLOCK (a part of 100 tries about 102
-# seeds), in order from 1000, skipping the block of the probes' episodes (cue_probe, read_capacity and
-# cue_target's held-out cue frames: at most 480 from seed 5000), below the far seeds.
-SEED_BLOCK = 1000
-PROBE_SEEDS = range(5000, 6000)
 # The paper's Table (Mikasa-Robo, 100 episodes per task): task -> (MemoryVLA, pi0) success in %.
 PAPER = {
     "ShellGameTouch": (88, 33),
@@ -65,51 +54,8 @@ PAPER = {
     "RememberColor5": (30, 22),
     "RememberColor9": (20, 15),
 }
-# The cpu preset's LLM twice as wide (2 x 128): its EOS state learns the ball's slot on the cue frame
-# (cue_learnability: 87% at step 600), which the preset's 2 x 64 does not (34% at step 800). One line of
-# flow YAML, the form --policy.llm_config takes.
-WIDE_LLM = yaml.safe_dump(
-    resized_llama(PRESETS["cpu"]["llm_config"], 2, 128), default_flow_style=True, width=1 << 20
-).strip()
-# name -> (memory_type, policy overrides). The others after the first two are not the authors' training:
-# entry gradients (memory_entry_gradient), a 4-head retrieval (the authors' block has one head), retrieval
-# queries and keys placed by token (memory_token_positions), and a wider LLM (llm_config), with its
-# no-memory twin, with entry gradients, with entry gradients and token positions, and with the episode's
-# first frame kept in the training banks.
-VARIANTS = {
-    "memory": ("both", {}),
-    "no memory": ("none", {}),
-    "memory + entry gradient": ("both", {"memory_entry_gradient": "true"}),
-    "memory + 4 heads": ("both", {"memory_num_heads": "4"}),
-    "memory + token positions": ("both", {"memory_token_positions": "true"}),
-    "memory + 4 heads + LLM 2 x 128": ("both", {"memory_num_heads": "4", "llm_config": WIDE_LLM}),
-    "no memory + LLM 2 x 128": ("none", {"llm_config": WIDE_LLM}),
-    "memory + 4 heads + entry gradient + LLM 2 x 128": (
-        "both",
-        {"memory_num_heads": "4", "memory_entry_gradient": "true", "llm_config": WIDE_LLM},
-    ),
-    # with the retrieval placed by token: the read that carried the slot when trained on it (read_capacity)
-    "memory + 4 heads + entry gradient + LLM 2 x 128 + token positions": (
-        "both",
-        {
-            "memory_num_heads": "4",
-            "memory_entry_gradient": "true",
-            "llm_config": WIDE_LLM,
-            "memory_token_positions": "true",
-        },
-    ),
-    # memory_keep_first_frame: every training bank that reaches past the start holds step 0 (the cue
-    # frame), as every inference bank does; without it only 6 of an episode's 30 samples do
-    "memory + 4 heads + entry gradient + LLM 2 x 128 + first frame kept": (
-        "both",
-        {
-            "memory_num_heads": "4",
-            "memory_entry_gradient": "true",
-            "llm_config": WIDE_LLM,
-            "memory_keep_first_frame": "true",
-        },
-    ),
-}
+# name -> memory_type
+VARIANTS = {"memory": "both", "no memory": "none"}
 # The cpu preset at the memory demo's settings: a call every 4 steps, chunks of 8, windows of 3 frames 4
 # steps apart and a burn-in of 3 more (the 6 frames span 20 steps: step 0 is within reach of the samples
 # at steps 0-20), lr 1e-3, no augmentation.
@@ -123,83 +69,30 @@ ACTION_NOISE = 0.1
 # them from close by (not the paper's input: a CPU-scale choice, and its rows are named so).
 CAMERAS = ("top", "wrist")
 VISION_LR_ROW = ", vision lr "  # the row name's suffix of --vision-lr
+TOLD_ROW = ", told the answer"  # the row name's suffix of --told
 
 
 def variant_settings(name: str, steps: int, threads: int | None, row_overrides: dict) -> TrainSettings:
     """SETTINGS for the variant ``name`` of VARIANTS, with its row's policy overrides (camera, vision lr)."""
-    memory_type, overrides = VARIANTS[name]
     return replace(
         SETTINGS,
         steps=steps,
         threads=threads,
-        policy_overrides={**SETTINGS.policy_overrides, **row_overrides, **overrides},
-    ).with_memory_type(memory_type)
+        policy_overrides={**SETTINGS.policy_overrides, **row_overrides},
+    ).with_memory_type(VARIANTS[name])
 
 
 def family(task: str) -> str:
     return task.split("-")[0]
 
 
-def row_key(task: str, camera: str, vision_lr: float | None = None, demonstrations: int | None = None) -> str:
-    """The table's row (and checkpoint) name of ``task`` seen through ``camera``, trained on
-    ``demonstrations`` merged ones (None: the first recording alone), its vision backbones trained at
-    ``vision_lr`` (None: the optimizer's lr); without ``vision_lr`` also the dataset's name."""
+def row_key(task: str, camera: str, vision_lr: float | None = None, told: bool = False) -> str:
+    """The table's row (and checkpoint) name of ``task`` seen through ``camera``, told the answer or not, its
+    vision backbones trained at ``vision_lr`` (None: the optimizer's lr); without ``vision_lr`` also the
+    dataset's name."""
     key = task if camera == "top" else f"{task}, {camera} camera"
-    key = key if demonstrations is None else f"{key}, {demonstrations} demonstrations"
+    key = f"{key}{TOLD_ROW}" if told else key
     return key if vision_lr is None else f"{key}{VISION_LR_ROW}{vision_lr:g}"
-
-
-def recording_parts(episodes: int, more: int, part: int) -> list[tuple[int, int]]:
-    """``Study.demonstrations``' parts: ``episodes`` from RECORD_SEED (the recording every row without
-    --more-episodes trains on), then ``more`` in parts of up to ``part`` episodes, each from the next
-    multiple of SEED_BLOCK outside PROBE_SEEDS."""
-    if part > SEED_BLOCK // 2:
-        raise ValueError(
-            f"--part-episodes {part}: at most {SEED_BLOCK // 2}, so that a part's seeds (its episodes and "
-            f"the expert's failures) stay within the {SEED_BLOCK} from its first"
-        )
-    sizes = [min(part, more - done) for done in range(0, more, part)]
-    # far more first seeds than sizes: zip stops at the sizes
-    firsts = (s for s in range(SEED_BLOCK, FAR_SEED, SEED_BLOCK) if s not in PROBE_SEEDS)
-    return [(RECORD_SEED, episodes), *zip(firsts, sizes, strict=False)]
-
-
-def add_recording_arguments(parser) -> None:
-    """The options of ``recording_parts`` and of their recording, shared with ``cue_target``."""
-    parser.add_argument(
-        "--action-noise", type=float, default=ACTION_NOISE, help="the recorder's DART noise; 0 = none"
-    )
-    parser.add_argument(
-        "--more-episodes", type=int, default=0, help="demonstrations beyond --episodes, merged with them"
-    )
-    parser.add_argument("--part-episodes", type=int, default=100, help="episodes per part of --more-episodes")
-    parser.add_argument(
-        "--record-processes", type=int, default=1, help="parts recorded at a time, one process each"
-    )
-
-
-@dataclass(frozen=True)
-class Demonstrations:
-    """A task's recording as ``--episodes`` and ``--more-episodes`` ask for it."""
-
-    path: Path  # the dataset to train on: the merge of the parts, or the one part
-    parts: list[tuple[int, int]]  # (first seed, episodes) of each part, in the merge's order
-    part_paths: list[Path]  # each part's dataset
-
-    @property
-    def merged(self) -> int | None:
-        """The merge's episode count (the rows' "..., N demonstrations"); None for a single part."""
-        return sum(n for _, n in self.parts) if len(self.parts) > 1 else None
-
-
-def demonstrations(study: Study, task: str, camera: str, args) -> Demonstrations:
-    """``task``'s expert demonstrations seen through ``camera`` (whole episodes: they hold still at the
-    target after the first success) as ``args`` asks for them, recorded unless already there."""
-    parts = recording_parts(args.episodes, args.more_episodes, args.part_episodes)
-    env = MikasaEnv(task=task, end_on_success=False, wrist_camera=camera == "wrist")
-    name = dataset_key(row_key(task, camera))
-    path = study.demonstrations(env, parts, name, args.action_noise, args.record_processes)
-    return Demonstrations(path, parts, study.part_paths(parts, name))
 
 
 def dataset_key(key: str) -> str:
@@ -232,35 +125,34 @@ def main() -> None:
         "--vision-lr",
         type=float,
         default=None,
-        help=f"the vision backbones' lr (--policy.vision_lr; default: the lr, {SETTINGS.lr:g})",
+        help=f"the vision backbones' lr (--policy.optimizer_lr_vision; default: the lr, {SETTINGS.lr:g})",
+    )
+    parser.add_argument(
+        "--told", action="store_true", help="ShellGameTouch: every instruction names the answer (the bound)"
+    )
+    parser.add_argument(
+        "--action-noise", type=float, default=ACTION_NOISE, help="the recorder's DART noise; 0 = none"
     )
     parser.add_argument("--name", default="memory_vs_none", help="results/<name>.{json,md,png}")
-    add_recording_arguments(parser)
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
-    wrist = args.camera == "wrist"
-    row_overrides = {"image_key": f"{OBS_IMAGES}.{args.camera}"} if wrist else {}
+    row_overrides = {"image_key": f"{OBS_IMAGES}.{args.camera}"} if args.camera == "wrist" else {}
     if args.vision_lr is not None:
-        row_overrides["vision_lr"] = f"{args.vision_lr:g}"
+        row_overrides["optimizer_lr_vision"] = f"{args.vision_lr:g}"
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
-        recording = demonstrations(study, task, args.camera, args)
-        dataset = recording.path
-        key = row_key(task, args.camera, args.vision_lr, recording.merged)
+        env = MikasaEnv(task=task, wrist_camera=args.camera == "wrist", told_answer=args.told)
+        key = row_key(task, args.camera, args.vision_lr, args.told)
+        # whole episodes: they hold still at the target after the first success, as the benchmark runs them
+        recorder = replace(env, end_on_success=False)
+        dataset = study.dataset(recorder, args.episodes, RECORD_SEED, dataset_key(key), args.action_noise)
         for name in [v.strip() for v in args.variants.split(",")]:
             settings = variant_settings(name, args.steps, args.threads, row_overrides)
 
-            def run(task=task, key=key, name=name, settings=settings, dataset=dataset) -> dict:
+            def run(env=env, key=key, name=name, settings=settings, dataset=dataset) -> dict:
                 checkpoint = study.checkpoint(dataset, f"{key} {name}", settings)
-                tag = run_tag(checkpoint)
-                row = evaluate_seed_sets(
-                    checkpoint,
-                    task,
-                    args.output / f"eval_{tag}",
-                    (args.eval_episodes, args.far_seed_episodes),
-                    study.clock,
-                    args.threads,
-                    wrist,
-                )
+                episodes = (args.eval_episodes, args.far_seed_episodes)
+                output = args.output / f"eval_{run_tag(checkpoint)}"
+                row = evaluate_seed_sets(checkpoint, env, output, episodes, study.clock, args.threads)
                 row["train_steps"] = settings.steps  # Study.checkpoint trains or resumes to exactly these
                 return row
 
@@ -275,43 +167,47 @@ def main() -> None:
 
 def evaluate_seed_sets(
     checkpoint: Path,
-    task: str,
+    env: MikasaEnv,
     output: Path,
     episodes: tuple[int, int],
     clock: Clock,
     threads: int | None,
-    wrist_camera: bool = False,
 ) -> dict:
     """``evaluate_outcomes`` on ``episodes[0]`` episodes from the benchmark's seed into ``output`` and, unless
     ``episodes[1]`` is 0, on that many from the far seeds into ``<output>_far`` (the row's "far seeds")."""
-    row = evaluate_outcomes(checkpoint, task, output, episodes[0], EVAL_SEED, clock, threads, wrist_camera)
+    row = evaluate_outcomes(checkpoint, env, output, episodes[0], EVAL_SEED, clock, threads)
     if episodes[1]:
         far = output.with_name(f"{output.name}_far")
-        row["far seeds"] = evaluate_outcomes(
-            checkpoint, task, far, episodes[1], FAR_SEED, clock, threads, wrist_camera
-        )
+        row["far seeds"] = evaluate_outcomes(checkpoint, env, far, episodes[1], FAR_SEED, clock, threads)
     return row
 
 
 def evaluate_outcomes(
     checkpoint: Path,
-    task: str,
+    env: MikasaEnv,
     output: Path,
     episodes: int,
     seed: int,
     clock: Clock,
     threads: int | None,
-    wrist_camera: bool = False,
 ) -> dict:
-    """lerobot-eval of ``checkpoint`` on ``episodes`` episodes from ``seed`` (reused when already there):
-    success with its interval and the outcome shares (``wrist_camera``: the env also renders the hand
-    camera, for a policy that reads it)."""
+    """lerobot-eval of ``checkpoint`` in ``env`` on ``episodes`` episodes from ``seed`` (reused when already
+    there): success with its interval, the outcome shares and the success by cue length."""
     outcome_log = output.parent / f"{output.name}_outcomes.jsonl"
     if not (output / "eval_info.json").exists():
-        clock.log(f"{task}: evaluating {checkpoint.parents[2].name} on {episodes} episodes from seed {seed}")
+        clock.log(
+            f"{env.task}: evaluating {checkpoint.parents[2].name} on {episodes} episodes from seed {seed}"
+        )
         outcome_log.unlink(missing_ok=True)
-        env = MikasaEnv(task=task, wrist_camera=wrist_camera, outcome_log=str(outcome_log))
-        evaluate(checkpoint, env, output, clock, episodes, seed=seed, threads=threads)
+        evaluate(
+            checkpoint,
+            replace(env, outcome_log=str(outcome_log)),
+            output,
+            clock,
+            episodes,
+            seed=seed,
+            threads=threads,
+        )
     overall = json.loads((output / "eval_info.json").read_text())["overall"]
     lines = [json.loads(line) for line in outcome_log.read_text().splitlines()]
     outcomes = Counter(line["outcome"] for line in lines)
@@ -344,36 +240,29 @@ def percent(value: float | None) -> str:
     return "-" if value is None else f"{value:.1f}%"
 
 
-def table(results: dict, experts: dict, names=VARIANTS) -> str:
-    """The markdown table of ``results`` (task -> variant -> row), the variants ``names`` in their order."""
+def table(results: dict, experts: dict) -> str:
+    """The markdown table of ``results`` (task -> variant -> row), the variants in VARIANTS' order."""
     lines = [
-        "| task | variant | success (95% interval) | episodes (official 50 first) | training steps "
-        "| right target, not held | wrong target | none reached | far seeds: success | chance | expert "
-        "| paper: MemoryVLA, pi0 |",
+        "| task | variant | success (95% interval) | training steps "
+        "| right target, not held | wrong target | none reached | no head start: success | far seeds: success "
+        "| chance | expert | paper: MemoryVLA, pi0 |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, row in results.items():
-        for name in names:
-            if name not in row:
-                continue
+        for name in [name for name in VARIANTS if name in row]:
             r, o = row[name], row[name]["outcomes"]
-            low, high = r["interval"]
-            far = row[name].get("far seeds")
-            far_cell = (
-                f"{far['success']:.1f}% [{far['interval'][0]:.1f}, {far['interval'][1]:.1f}] (n={far['episodes']})"
-                if far
-                else "-"
-            )
+            far = r.get("far seeds")
+            no_head_start = r.get("by cue length", {}).get("first call all no-op")
             expert = experts.get(dataset_key(task))
             memory_vla, pi0 = PAPER.get(family(task), (None, None))
             # a task without candidates to reach (InterceptMedium) has no breakdown, only success or failure
             keys = ("right target not held", "wrong target", "none reached")
             breakdown = " | ".join("-" if chance(task) is None else f"{o[key]:.1f}%" for key in keys)
             lines.append(
-                f"| {task} | {name} | {r['success']:.1f}% [{low:.1f}, {high:.1f}] | {r['episodes']} | "
-                f"{r['train_steps']:,} | {breakdown} | "
-                f"{far_cell} | {percent(chance(task))} | {percent(expert and expert['success'])} | "
-                f"{percent(memory_vla)}, {percent(pi0)} |"
+                f"| {task} | {name} | {interval_cell(r)} | {r['train_steps']:,} | {breakdown} | "
+                f"{'-' if no_head_start is None else f'{no_head_start["success"]:.1f}% (n={no_head_start["episodes"]})'} | "
+                f"{'-' if far is None else interval_cell(far)} | {percent(chance(task))} | "
+                f"{percent(expert and expert['success'])} | {percent(memory_vla)}, {percent(pi0)} |"
             )
     return "\n".join(lines)
 

@@ -34,6 +34,16 @@ IMAGE_SIZE = 128  # both Mikasa-Robo cameras render 128 x 128
 STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 OUTCOMES = ("success", "right target not held", "wrong target", "none reached")
+# ShellGameTouch's mugs in the simulator's order (mug_left, mug_center, mug_right: cup_with_ball_number)
+MUG_SLOTS = ("left", "middle", "right")
+
+
+def told_instruction(slot: int) -> str:
+    """A ShellGameTouch instruction that gives the answer: the mug (an index into MUG_SLOTS) to touch.
+    Short: the official instruction and the answer together would not fit the ``cpu`` preset's prompt."""
+    if not 0 <= slot < len(MUG_SLOTS):
+        raise ValueError(f"slot must index MUG_SLOTS {MUG_SLOTS}; got {slot}")
+    return f"Touch the {MUG_SLOTS[slot]} cup."
 
 
 class LeRobotMikasa(gym.Wrapper):
@@ -47,8 +57,14 @@ class LeRobotMikasa(gym.Wrapper):
         wrist_camera: bool = False,
         end_on_success: bool = True,
         outcome_log: str | None = None,
+        told_answer: bool = False,
     ):
         super().__init__(env)
+        if told_answer and not task.startswith("ShellGameTouch"):
+            raise ValueError(
+                f"told_answer names the mug that hides the ball: ShellGameTouch only, not {task!r}."
+            )
+        self.told_answer = told_answer
         self.wrist_camera = wrist_camera
         self.end_on_success = end_on_success
         self.outcome_log = outcome_log
@@ -71,6 +87,8 @@ class LeRobotMikasa(gym.Wrapper):
         self._succeeded = False
 
     def task_description(self) -> str:
+        if self.told_answer:  # the scene of the last reset
+            return told_instruction(touch_scene(self.env).right)
         return self._instruction
 
     @property
@@ -129,9 +147,12 @@ def make_mikasa_env(
     wrist_camera: bool = False,
     end_on_success: bool = True,
     outcome_log: str | None = None,
+    told_answer: bool = False,
 ) -> LeRobotMikasa:
     """One Mikasa-Robo env on the CPU under the official protocol, wrapped for LeRobot."""
-    return LeRobotMikasa(official_env(task, episode_length), task, wrist_camera, end_on_success, outcome_log)
+    return LeRobotMikasa(
+        official_env(task, episode_length), task, wrist_camera, end_on_success, outcome_log, told_answer
+    )
 
 
 @EnvConfig.register_subclass("mikasa")
@@ -153,6 +174,9 @@ class MikasaEnv(TaskEnvConfig):
     outcome_log: a file to which every finished episode appends one JSON line (seed, outcome: success /
         right target not held / wrong target / none reached; acts_from: the first step at which actions
         act, after the cue, for tasks with targets to touch), for the failure breakdown.
+    told_answer: ShellGameTouch only: the instruction names the mug that hides the ball ("Touch the left
+        cup."), so that nothing needs remembering. A policy trained and evaluated so bounds what a perfect
+        memory of the cue could give it (``benchmarks/mikasa/memory_vs_none.py --told``).
     """
 
     state_names: ClassVar = STATE_NAMES
@@ -165,6 +189,7 @@ class MikasaEnv(TaskEnvConfig):
     wrist_camera: bool = False
     end_on_success: bool = True
     outcome_log: str | None = None
+    told_answer: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -188,6 +213,7 @@ class MikasaEnv(TaskEnvConfig):
             wrist_camera=self.wrist_camera,
             end_on_success=self.end_on_success,
             outcome_log=self.outcome_log,
+            told_answer=self.told_answer,
         )
 
 

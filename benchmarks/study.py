@@ -1,31 +1,29 @@
-"""Record -> lerobot-train -> lerobot-eval through the LeRobot CLIs, for any env config of the plugin.
+"""A memory study through the LeRobot CLIs: record expert demonstrations -> lerobot-train -> lerobot-eval,
+for any env config of the plugin.
 
-Used by the demo (``examples/memory_demo.py``), the benchmarks' harness and the end-to-end tests: each run
+Used by the demo (``python -m examples.memory_demo``), the benchmarks and the end-to-end tests: each run
 trains a CPU preset on recorded expert demonstrations and evaluates the checkpoint in the gymnasium env,
-exactly as a user would from the shell.
+exactly as a user would from the shell. It lives beside the benchmarks, outside the installed package: the
+package holds the policy, its envs and its CLIs; this is the skeleton of this project's experiments.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import multiprocessing
 import os
 import re
 import shutil
 import subprocess
 import sys
+import textwrap
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from lerobot.datasets.dataset_tools import merge_datasets
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-from .envs.common import TaskEnvConfig
-from .envs.recording import record
+from lerobot_policy_memoryvla.envs.common import TaskEnvConfig
+from lerobot_policy_memoryvla.envs.recording import record
 
 BIN = Path(sys.executable).parent
 OFFLINE_ENV = {
@@ -174,14 +172,11 @@ def trained_steps(output: Path) -> int | None:
     return json.loads(state.read_text())["step"] if state.exists() else None
 
 
-def train(
-    dataset: Path, output: Path, settings: TrainSettings, clock: Clock, cli: list[str] | None = None
-) -> Path:
+def train(dataset: Path, output: Path, settings: TrainSettings, clock: Clock) -> Path:
     """lerobot-train on a local dataset; returns the final checkpoint directory. A run in ``output`` whose
     last checkpoint has fewer than ``settings.steps`` steps is resumed to them (``--resume``: its own
     config, weights and optimizer state; the lr schedule of these presets is constant, so only the data
-    order differs from one run of all the steps); its output goes to ``<output>_to_<steps>.log``. ``cli``:
-    the command to run instead of lerobot-train (one that registers another policy type, then runs it)."""
+    order differs from one run of all the steps); its output goes to ``<output>_to_<steps>.log``."""
     done = trained_steps(output)
     if done is not None and done >= settings.steps:
         raise ValueError(
@@ -205,8 +200,9 @@ def train(
             *settings.length_arguments(),
         ]
         log = output.parent / f"{output.name}_to_{settings.steps}.log"
-    command = cli or [str(BIN / "lerobot-train")]
-    run_cli([*command, *start], log, clock, r"step:\S+ .*?loss:\S+", _threads(settings.threads))
+    run_cli(
+        [str(BIN / "lerobot-train"), *start], log, clock, r"step:\S+ .*?loss:\S+", _threads(settings.threads)
+    )
     return last
 
 
@@ -275,22 +271,6 @@ def run_tag(checkpoint: Path) -> str:
     return checkpoint.parents[2].name.removeprefix("train_")
 
 
-def _recorded_episodes(path: Path) -> int:
-    """Episodes saved in the LeRobotDataset at ``path`` (0: none there). LeRobot writes meta/info.json with
-    the first episode and counts each saved one there: a recording that stopped part way has fewer."""
-    info = path / "meta" / "info.json"
-    return json.loads(info.read_text())["total_episodes"] if info.exists() else 0
-
-
-def _record_part(job: tuple[TaskEnvConfig, int, Path, int, float]) -> int:
-    """``record`` ``episodes`` from ``seed`` into a fresh ``path`` (an interrupted recording's folder is
-    removed first); returns the episodes tried. One argument, for ``ProcessPoolExecutor.map``."""
-    env, episodes, path, seed, action_noise = job
-    shutil.rmtree(path, ignore_errors=True)
-    _, tried = record(env, episodes, path, repo_id=f"local/{path.name}", seed=seed, action_noise=action_noise)
-    return tried
-
-
 class Study:
     """The skeleton of a memory experiment: expert demonstrations recorded once, checkpoints trained once,
     one result per variant kept in ``<output>/results.json`` as soon as it is done (a rerun resumes where
@@ -321,88 +301,30 @@ class Study:
         name: str | None = None,
         action_noise: float = 0.0,
     ) -> Path:
-        """``episodes`` expert demonstrations in ``env`` from ``seed`` (recorded unless already there, with
-        ``record``'s ``action_noise``); the expert's success rate goes to ``results["experts"]``."""
-        return self.demonstrations(env, [(seed, episodes)], name or env.task, action_noise)
-
-    def demonstrations(
-        self,
-        env: TaskEnvConfig,
-        parts: list[tuple[int, int]],
-        name: str,
-        action_noise: float = 0.0,
-        processes: int = 1,
-    ) -> Path:
-        """Expert demonstrations in ``env`` recorded in ``parts`` ((first seed, episodes) each, ``processes``
-        recordings at a time) and, when there are several, merged in order by LeRobot's ``merge_datasets``
-        into ``data_<name>, <total> demonstrations``. The first part is the dataset ``name``, the others
-        ``<name>, from seed <seed>``: a larger recording reuses a smaller one's parts. Each part, and the
-        merge, is recorded only when it is not already there. ``results["experts"]`` gets each part's
-        success rate and the merge's, with its parts (which tell each episode's seed range)."""
-        seeds = [seed for seed, _ in parts]
-        if len(set(seeds)) != len(seeds) or len(parts) == 0:
-            raise ValueError(f"parts need distinct first seeds, at least one; got {parts}")
-        names = self.part_names(parts, name)
-        paths = self.part_paths(parts, name)
-        missing = [i for i, path in enumerate(paths) if _recorded_episodes(path) < parts[i][1]]
-        for i in missing:
-            self.clock.log(
-                f"{env.task}: recording {parts[i][1]} expert episodes from seed {parts[i][0]} -> {paths[i]}"
-            )
-        jobs = [(env, parts[i][1], paths[i], parts[i][0], action_noise) for i in missing]
-        if processes > 1 and len(jobs) > 1:
-            # processes, not threads: the simulators hold the GIL; spawned, since a forked simulator or
-            # torch may hang
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(min(processes, len(jobs)), mp_context=context) as pool:
-                tried = list(pool.map(_record_part, jobs))
-        else:
-            tried = [_record_part(job) for job in jobs]
-        for i, n in zip(missing, tried, strict=True):
-            self._expert(names[i], parts[i][1], n, action_noise)
-        if len(parts) == 1:
-            return paths[0]
-        experts = self.results["experts"]
-        total = sum(episodes for _, episodes in parts)
-        merged_name = f"{name}, {total} demonstrations"
-        merged = self.output / f"data_{slug(merged_name)}"
-        recorded_parts = experts.get(merged_name, {}).get("parts")
-        # merged again unless this merge of these parts was finished: a part recorded again (or a total
-        # made of other parts) would leave it stale
-        if missing or recorded_parts != [list(part) for part in parts] or _recorded_episodes(merged) < total:
-            shutil.rmtree(merged, ignore_errors=True)
-            self.clock.log(f"merging {len(parts)} recordings ({total} episodes) -> {merged}")
-            recordings = [LeRobotDataset(f"local/{path.name}", root=path) for path in paths]
-            merge_datasets(recordings, output_repo_id=f"local/{merged.name}", output_dir=merged)
-            self._expert(merged_name, total, sum(experts[n]["tried"] for n in names), action_noise)
-            experts[merged_name]["parts"] = [list(part) for part in parts]
-            self.save()
-        return merged
-
-    @staticmethod
-    def part_names(parts: list[tuple[int, int]], name: str) -> list[str]:
-        """The names of ``demonstrations``' recordings of ``parts`` (their experts' keys)."""
-        return [name] + [f"{name}, from seed {seed}" for seed, _ in parts[1:]]
-
-    def part_paths(self, parts: list[tuple[int, int]], name: str) -> list[Path]:
-        """The folders of ``demonstrations``' recordings of ``parts``."""
-        return [self.output / f"data_{slug(n)}" for n in self.part_names(parts, name)]
-
-    def _expert(self, name: str, episodes: int, tried: int, action_noise: float) -> None:
-        """Keep the expert's success rate on the recording ``name``."""
-        expert = {
+        """``episodes`` expert demonstrations in ``env`` from ``seed`` in ``<output>/data_<name>`` (recorded
+        unless all there: an interrupted recording is recorded again, with ``record``'s ``action_noise``);
+        the expert's success rate goes to ``results["experts"][name]``."""
+        name = name or env.task
+        path = self.output / f"data_{slug(name)}"
+        info = path / "meta" / "info.json"  # LeRobot counts each saved episode there
+        if info.exists() and json.loads(info.read_text())["total_episodes"] >= episodes:
+            return path
+        self.clock.log(f"{env.task}: recording {episodes} expert episodes from seed {seed} -> {path}")
+        shutil.rmtree(path, ignore_errors=True)
+        _, tried = record(
+            env, episodes, path, repo_id=f"local/{path.name}", seed=seed, action_noise=action_noise
+        )
+        self.results.setdefault("experts", {})[name] = {
             "episodes": episodes,
             "tried": tried,
             "success": 100 * episodes / tried,
             "action_noise": action_noise,
         }
-        self.results.setdefault("experts", {})[name] = expert
         self.save()
+        return path
 
-    def checkpoint(
-        self, dataset: Path, name: str, settings: TrainSettings, cli: list[str] | None = None
-    ) -> Path:
-        """The last checkpoint of lerobot-train (or ``train``'s ``cli``) on ``dataset`` with ``settings``:
+    def checkpoint(self, dataset: Path, name: str, settings: TrainSettings) -> Path:
+        """The last checkpoint of lerobot-train on ``dataset`` with ``settings``:
         trained unless there, resumed to ``settings.steps`` when there with fewer (more: an error, rather
         than a table that names the wrong step count)."""
         run = self.output / f"train_{slug(name)}"
@@ -412,7 +334,7 @@ class Study:
         self.clock.log(
             f"{name}: lerobot-train ({settings.steps} steps{'' if done is None else f', from {done}'})"
         )
-        return train(dataset, run, settings, self.clock, cli)
+        return train(dataset, run, settings, self.clock)
 
     def variant(self, *keys: str, run: Callable[[], dict]) -> dict:
         """``results[keys[0]][keys[1]]...``, computed by ``run()`` and saved unless already there."""
@@ -462,7 +384,7 @@ def bar_plot(
 
     variants = list(dict.fromkeys(name for group in groups.values() for name in group))
     width = 0.8 / len(variants)
-    fig, ax = plt.subplots(figsize=(2.4 + (0.9 + 0.7 * len(variants)) * len(groups), 3.8))
+    fig, ax = plt.subplots(figsize=(2.4 + (0.9 + 0.7 * len(variants)) * len(groups), 4.2))
     for i, name in enumerate(variants):
         for j, results in enumerate(groups.values()):
             if name not in results:
@@ -475,7 +397,7 @@ def bar_plot(
     for j, group in enumerate(groups):
         if (level := chance.get(group)) is not None:  # a task without candidates has no chance level
             ax.hlines(level, j - 0.45, j + 0.45, colors="black", linestyles="--", label="chance")
-    ax.set_xticks(range(len(groups)), list(groups))
+    ax.set_xticks(range(len(groups)), [textwrap.fill(group, 20) for group in groups], fontsize=8)
     ax.set_ylabel("success rate (%), 95% interval")
     ax.set_ylim(0, 115)
     if title:
