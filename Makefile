@@ -143,6 +143,8 @@ performance: $(STAMP)
 	$(VENV)/bin/python -m benchmarks.performance.episode_length
 	$(VENV)/bin/python -m benchmarks.performance.batched_envs
 	$(VENV)/bin/python -m benchmarks.performance.train_step
+	$(VENV)/bin/python -m benchmarks.performance.cached_perception
+	$(VENV)/bin/python -m benchmarks.performance.lora_at_scale
 
 summary: $(STAMP)
 	$(VENV)/bin/python -m lerobot_policy_memoryvla.summary --preset paper

@@ -4,6 +4,12 @@ A DiT denoises a chunk of T actions. The fused cognitive token c~ (projected and
 timestep embedding) is prepended to the action tokens as one condition token ("cognition attention"
 through the joint self-attention); every block also cross-attends to the projected fused perceptual
 tokens p~ ("perception attention"). Noise schedules and DDIM sampling come from diffusers.
+
+The perception attention's keys and values depend on p~ only, not on the noisy chunk or the diffusion
+step: they are computed once per model call (``DiffusionTransformer.perception_keys_values``) and shared by
+its 10 DDIM steps and both classifier-free-guidance branches (at the paper's sizes they were two thirds of
+the DiT's FLOPs when each of the 20 passes recomputed them), and once per training sample for its
+repeated diffusion draws.
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.models.embeddings import get_timestep_embedding
-from einops import repeat
+from einops import rearrange, repeat
 from timm.layers import Attention, Mlp
 from torch import Tensor, nn
 
@@ -55,8 +61,18 @@ class CognitionEmbedder(nn.Module):
         return self.linear(c)  # [B, hidden]
 
 
+# Per block, the perception attention's keys and values [B, heads, N_p, head_dim]; None without it.
+PerceptionKV = list[tuple[Tensor, Tensor]] | None
+
+
 class DiTBlock(nn.Module):
-    """x += SelfAttn(LN1 x); x += CrossAttn(LN3 x, P, P); x += MLP(LN2 x)."""
+    """x += SelfAttn(LN1 x); x += CrossAttn(LN3 x, P, P); x += MLP(LN2 x).
+
+    The cross-attention's weights live in an ``nn.MultiheadAttention`` (its parameter names are the
+    checkpoints'), applied here in two halves: the keys and values of P once per call
+    (``perception_keys_values``), the queries and the output per pass (``_perceive``); the same math, scale
+    1/sqrt(head_dim), no dropout.
+    """
 
     def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float, perception_attention: bool):
         super().__init__()
@@ -70,12 +86,39 @@ class DiTBlock(nn.Module):
         self.norm2 = nn.LayerNorm(hidden_size, elementwise_affine=False, eps=1e-6)
         self.mlp = Mlp(hidden_size, int(hidden_size * mlp_ratio), act_layer=_tanh_gelu)
 
-    def forward(self, x: Tensor, perception: Tensor | None) -> Tensor:
-        # x: [B, 1+T, hidden]; perception: [B, N_p, hidden]
+    def _heads(self, x: Tensor, part: int) -> Tensor:
+        """Projection ``part`` (0 queries, 1 keys, 2 values) of x [B, n, hidden] -> [B, heads, n, head_dim]."""
+        attention = self.perception_attention
+        width = attention.embed_dim
+        rows = slice(part * width, (part + 1) * width)
+        projected = F.linear(
+            x, attention.in_proj_weight[rows], attention.in_proj_bias[rows]
+        )  # [B, n, hidden]
+        return rearrange(projected, "b n (h d) -> b h n d", h=attention.num_heads)
+
+    def perception_keys_values(self, perception: Tensor) -> tuple[Tensor, Tensor]:
+        """perception [B, N_p, hidden] -> keys, values [B, heads, N_p, head_dim]."""
+        return self._heads(perception, 1), self._heads(perception, 2)
+
+    def _perceive(self, x: Tensor, keys: Tensor, values: Tensor) -> Tensor:
+        """x [R*B, 1+T, hidden]: R stacked copies of the B rows of keys/values [B, heads, N_p, head_dim]
+        (the guidance branches, the repeated diffusion draws; copy r of row b at r*B + b) read the same keys
+        and values, broadcast rather than copied."""
+        q = self._heads(self.norm_perception(x), 0)  # [R*B, heads, 1+T, head_dim]
+        B = keys.shape[0]
+        if q.shape[0] % B:
+            raise ValueError(f"{q.shape[0]} action rows cannot share the keys of {B} perception rows")
+        q = rearrange(q, "(r b) h n d -> r b h n d", b=B)
+        R = q.shape[0]
+        read = F.scaled_dot_product_attention(q, keys.expand(R, *keys.shape), values.expand(R, *values.shape))
+        read = rearrange(read, "r b h n d -> (r b) n (h d)")  # [R*B, 1+T, hidden]
+        return self.perception_attention.out_proj(read)
+
+    def forward(self, x: Tensor, perception_kv: tuple[Tensor, Tensor] | None) -> Tensor:
+        # x: [B, 1+T, hidden]; perception_kv: this block's keys and values of the perceptual tokens
         x = x + self.attn(self.norm1(x))
         if self.perception_attention is not None:
-            h = self.norm_perception(x)
-            x = x + self.perception_attention(h, perception, perception, need_weights=False)[0]
+            x = x + self._perceive(x, *perception_kv)
         return x + self.mlp(self.norm2(x))
 
 
@@ -154,23 +197,29 @@ class DiffusionTransformer(nn.Module):
         nn.init.zeros_(self.final_layer.linear.weight)  # the first prediction is eps = 0
         nn.init.zeros_(self.final_layer.linear.bias)
 
+    def perception_keys_values(self, perception: Tensor) -> PerceptionKV:
+        """Every block's keys and values of the fused perceptual tokens [B, N_p, d_p]: computed once, for
+        all the passes that share these tokens (None without perception attention)."""
+        if self.perception_embedder is None:
+            return None
+        projected = self.perception_embedder(perception)  # [B, N_p, hidden]
+        return [block.perception_keys_values(projected) for block in self.blocks]
+
     def forward(
         self,
         noisy_actions: Tensor,
         t: Tensor,
         cognition: Tensor,
-        perception: Tensor,
+        perception_kv: PerceptionKV,
         drop: Tensor | None = None,
     ) -> Tensor:
-        # noisy_actions: [B, T, A]; t: [B]; cognition: [B, d_c]; perception: [B, N_p, d_p]
+        # noisy_actions: [R*B, T, A]; t: [R*B]; cognition: [R*B, d_c]; perception_kv: perception_keys_values'
+        # of B rows, shared by the R stacked copies of them (R = 1: one row each)
         condition = self.t_embedder(t) + self.cognition_embedder(cognition, drop)  # [B, hidden]
         x = torch.cat([condition[:, None], self.x_embedder(noisy_actions)], dim=1)  # [B, 1+T, hidden]
         x = x + self.positional_embedding  # [B, 1+T, hidden]
-        perception = (
-            self.perception_embedder(perception) if self.perception_embedder is not None else None
-        )  # [B, N_p, hidden]
-        for block in self.blocks:
-            x = block(x, perception)
+        for i, block in enumerate(self.blocks):
+            x = block(x, None if perception_kv is None else perception_kv[i])
         return self.final_layer(x[:, 1:])  # [B, T, A]
 
 
@@ -244,7 +293,7 @@ class ActionExpert(nn.Module):
             noisy,
             timesteps.flatten(),
             repeat(c[:, 0], "b d -> (r b) d", r=R),
-            repeat(p, "b n d -> (r b) n d", r=R),
+            self.net.perception_keys_values(p),  # B rows: the R draws share a sample's keys and values
             drop.flatten(),
         )  # [R*B, T, A]
         error = F.mse_loss(eps.float(), noise.float(), reduction="none").mean(-1)  # [R*B, T]
@@ -265,11 +314,24 @@ class ActionExpert(nn.Module):
         cfg_scale: float = 1.5,
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
+        prefix: Tensor | None = None,
+        prefix_weights: Tensor | None = None,
     ) -> Tensor:
         """DDIM (eta 0) from Gaussian noise to a normalised chunk [B, T, A] (fp32).
 
         With ``cfg_scale != 1`` the conditional and unconditional branches run as one doubled batch and
         eps = eps_u + s * (eps_c - eps_u); the perceptual tokens condition both branches.
+
+        Prefix guidance (real-time chunking): ``prefix`` [B, T, A] holds the actions the chunk should start
+        with (the previous chunk's unexecuted rest) and ``prefix_weights`` [T] or [B, T] how much each step
+        must follow it (1: frozen, 0: free). At every step the predicted clean chunk
+        x0 = (x_t - sqrt(1 - a_t) eps) / sqrt(a_t) (a_t: the cumulative alpha of step t) is moved towards
+        the prefix, x0' = x0 + w * (prefix - x0), and eps is recomputed to match it,
+        eps' = (x_t - sqrt(a_t) x0') / sqrt(1 - a_t) = eps - sqrt(a_t / (1 - a_t)) * w * (prefix - x0),
+        which DDIM's step then follows. That is ΠGDM's guidance towards the prefix with the DiT's Jacobian
+        taken as the identity, at the weight that moves x0 by w (no gradient through the DiT, no guidance
+        weight to clip). At the last step a_{t-1} = 1, so the returned chunk equals the prefix where w = 1
+        and blends into the sampled rest where the weights fall.
         """
         B = p.shape[0]
         # The sampler's state stays fp32 under autocast: only the DiT runs in the autocast dtype.
@@ -281,17 +343,25 @@ class ActionExpert(nn.Module):
                 dtype=torch.float32,
                 generator=generator,
             )
-        cognition, perception, drop = c[:, 0], p, None
         guided = cfg_scale != 1.0
+        cognition, drop = c[:, 0], None
+        # the keys and values of p~, once for every step and both branches (they share p~)
+        perception_kv = self.net.perception_keys_values(p)
         if guided:
-            cognition, perception = torch.cat([cognition, cognition]), torch.cat([perception, perception])
+            cognition = torch.cat([cognition, cognition])
             drop = torch.arange(2 * B, device=p.device) >= B  # second half: unconditional
         self.sampler.set_timesteps(num_inference_steps, device=p.device)
+        alphas = self.sampler.alphas_cumprod.to(p.device)  # [num_train_timesteps]
         for t in self.sampler.timesteps:
             model_in = torch.cat([x, x]) if guided else x  # [B or 2B, T, A]
-            eps = self.net(model_in, t.expand(model_in.shape[0]), cognition, perception, drop).float()
+            eps = self.net(model_in, t.expand(model_in.shape[0]), cognition, perception_kv, drop).float()
             if guided:
                 eps_c, eps_u = eps.chunk(2)
                 eps = eps_u + cfg_scale * (eps_c - eps_u)
+            if prefix is not None:
+                a = alphas[t]
+                x0 = (x - (1 - a).sqrt() * eps) / a.sqrt()  # [B, T, A]
+                x0 = x0 + prefix_weights.reshape(-1, self.chunk_size, 1) * (prefix.float() - x0)
+                eps = (x - a.sqrt() * x0) / (1 - a).sqrt()
             x = self.sampler.step(eps, t, x).prev_sample  # [B, T, A]
         return x

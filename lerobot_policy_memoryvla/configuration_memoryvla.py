@@ -15,6 +15,7 @@ from typing import Any
 
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.policies.rtc import RTCConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGE
 from transformers import AutoConfig
 
@@ -234,6 +235,18 @@ class MemoryVLAConfig(PreTrainedConfig):
     # [authors] the sharpness of the ensemble's weights.
     ensemble_alpha: float = 0.1
 
+    # --- Deployment (lerobot-rollout) -------------------------------------------------------------------
+    # [LeRobot] real-time chunking's settings (execution horizon, prefix schedule); lerobot-rollout
+    # `--inference.type=rtc` sets them from `--inference.rtc.*`. None = RTCConfig's defaults.
+    rtc_config: RTCConfig | None = None
+    # [ours] a row whose instruction (its prompt tokens) changes starts a new episode's memory at that step:
+    # a bank of another task's frames is what no training sample held.
+    reset_on_task_change: bool = True
+    # [ours] start a row's memory anew every this many model calls (None: never). For continuous
+    # deployments (lerobot-rollout's base, sentry and highlight strategies never reset the policy), where
+    # the timesteps would otherwise grow past any training episode's (docs/deployment.md).
+    reset_every_calls: int | None = None
+
     # --- Actions -----------------------------------------------------------------------------------------
     # [ours] normalise actions with the 1st/99th percentiles ([authors]) of all frames of the training
     # dataset, recomputed from its data files (LeRobot's stats.json averages per-episode percentiles, which
@@ -334,6 +347,8 @@ class MemoryVLAConfig(PreTrainedConfig):
                 f"`memory_burn_in` ({self.memory_burn_in}) only fills the memory bank, and memory_type='none' "
                 "has none: set --policy.memory_burn_in=0."
             )
+        if self.reset_every_calls is not None and self.reset_every_calls < 1:
+            raise ValueError(f"`reset_every_calls` must be >= 1 or None, got {self.reset_every_calls}.")
         if self.n_action_steps > self.chunk_size:
             raise ValueError(
                 f"`n_action_steps` ({self.n_action_steps}) cannot exceed `chunk_size` ({self.chunk_size})."
@@ -503,9 +518,9 @@ class MemoryVLAConfig(PreTrainedConfig):
                 )
             )
             logging.warning(
-                "memory_stride=%d (the frames between two memory entries in training) but %s: at inference a "
-                "memory timestep then counts %d frames instead of %d, another unit than the model was "
-                "trained with.",
+                "memory_stride=%d (the frames between two memory entries in training) but %s: at inference the "
+                "bank gets an entry every %d frames instead of every %d (its timesteps stay in the trained "
+                "unit, frames / memory_stride), so it spans another stretch of the episode than in training.",
                 self.memory_stride,
                 calls,
                 call_stride,

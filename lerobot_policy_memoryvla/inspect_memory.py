@@ -37,7 +37,7 @@ from lerobot.utils.constants import OBS_STR
 from lerobot.utils.random_utils import set_seed
 from tqdm import tqdm
 
-from .probe import STREAMS, MemoryCall, MemoryProbe, entry_spans
+from .probe import STREAMS, MemoryCall, MemoryProbe, entry_spans, unwrapped
 
 SHOWN_ENTRIES = 3  # thumbnails per stream and call
 STRIP_HEIGHT = 24  # pixels per stream of the video's attention strip
@@ -423,7 +423,8 @@ def inspect(cfg: InspectConfig) -> list[dict]:
             raise RuntimeError(f"{episode.name}: the policy made no model call.")
         folder = Path(cfg.output_dir) / episode.name
         folder.mkdir(parents=True, exist_ok=True)
-        record = episode_record(episode, policy.config, policy.model.cognition.vision_backbone.grid_size)
+        grid = unwrapped(policy).model.cognition.vision_backbone.grid_size
+        record = episode_record(episode, policy.config, grid)
         layout, shown = _Layout.of(record, episode), _shown(record, cfg.shown_calls)
         attention_map(record, layout, folder / "attention.png")
         if shown:

@@ -18,6 +18,7 @@ import os
 import torch
 from einops import repeat
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.rtc import RTCConfig, RTCProcessor
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor, nn
 
@@ -129,6 +130,20 @@ class MemoryVLA(nn.Module):
         )  # [B, S]
 
 
+# LoRA's default targets (a regex over module names, as PEFT takes it): the LLM's and the ViTs' attention.
+PEFT_TARGET_MODULES = (
+    r"model\.cognition\.(llm\.layers\.\d+\.self_attn\.[qkvo]_proj"
+    r"|vision_backbone\.(dino|siglip)_featurizer\.blocks\.\d+\.attn\.(qkv|proj))"
+)
+# The modules trained in full under LoRA: new relative to the pretrained VLM.
+PEFT_FULLY_TRAINED = (
+    "model.cognition.perceptual_compression",
+    "model.cognition.projector",
+    "model.memory",
+    "model.action_expert",
+)
+
+
 class MemoryVLAPolicy(PreTrainedPolicy):
     config_class = MemoryVLAConfig
     name = "memoryvla"
@@ -183,6 +198,9 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                 module.compile(dynamic=True)
         self.register_buffer("_chunk_index", torch.tensor(chunk_index_table(config)), persistent=False)
         self._rollout: RolloutState | None = None
+        # Full resets so far: a model call that a reset overtook (lerobot-rollout's RTC thread infers while
+        # the strategy resets the engine for the next episode) does not write its episode's state back.
+        self._episodes_started = 0
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: MemoryVLAConfig | None = None, **kwargs):
@@ -227,6 +245,16 @@ class MemoryVLAPolicy(PreTrainedPolicy):
             eval_info=read_eval_info(getattr(cfg, "output_dir", None)),
         )
 
+    # LoRA through lerobot-train --peft.* ------------------------------------------------------------------
+
+    def _get_default_peft_targets(self) -> dict:
+        """What ``--peft.method_type=LORA`` adapts when ``--peft.target_modules`` is not given: the attention
+        projections of the pretrained VLM, the LLM's q/k/v/o and both ViTs' qkv/proj (its MLPs and
+        embeddings stay frozen). The parts MemoryVLA adds to the pretrained VLM, or that a converted
+        starting point holds at a fresh init (the SE bottleneck, the projector, the PCMB, the DiT), are
+        trained in full (PEFT's ``modules_to_save``; ``--peft.full_training_modules`` replaces the list)."""
+        return {"target_modules": PEFT_TARGET_MODULES, "modules_to_save": list(PEFT_FULLY_TRAINED)}
+
     # Recurrent state ----------------------------------------------------------------------------------
 
     @property
@@ -238,9 +266,11 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         """Start new episodes: clear memory bank, action queue and timestep counter.
 
         ``env_ids``: rows to reset (the others keep their episodes going); None resets every row and
-        forgets the batch size.
+        forgets the batch size (and a model call still running in another thread, such as lerobot-rollout's
+        real-time-chunking thread, keeps its result out of the new episodes).
         """
         if env_ids is None or self._rollout is None:
+            self._episodes_started += 1  # before the state is cleared: see _model_call
             self._rollout = None
             return
         rows = torch.zeros(self._rollout.batch_size, dtype=torch.bool, device=self._rollout.calls.device)
@@ -253,8 +283,8 @@ class MemoryVLAPolicy(PreTrainedPolicy):
             self._rollout = self._rollout.without_queue()
 
     def episode_state(self, rows: list[int] | Tensor | None = None) -> dict[str, Tensor]:
-        """Tensors to resume the running episodes elsewhere: the banks and the call counters, of every row
-        or of the rows ``rows`` (in that order).
+        """Tensors to resume the running episodes elsewhere: the banks, the call counters and the last
+        calls' memory timesteps, of every row or of the rows ``rows`` (in that order).
 
         Queued actions are not included: a restored policy starts with a model call.
         """
@@ -265,30 +295,32 @@ class MemoryVLAPolicy(PreTrainedPolicy):
             if rows is None
             else torch.as_tensor(rows, dtype=torch.long, device=self._rollout.calls.device)
         )
-        memory, calls = self._rollout.rows(index)
-        return {**memory.state_dict(), "calls": calls}
+        state = self._rollout.rows(index)
+        return {**state.memory.state_dict(), "calls": state.calls, "timestep": state.timestep}
 
     def load_episode_state(self, state: dict[str, Tensor]) -> None:
         device = next(self.parameters()).device
         self.reset()
         if not state:
             return
-        if "calls" not in state:
-            raise KeyError(f"Episode state needs 'calls'; got keys {sorted(state)}.")
+        if missing := [key for key in ("calls", "timestep") if key not in state]:
+            raise KeyError(f"Episode state needs {missing}; got keys {sorted(state)}.")
         state = {k: v.to(device).clone() for k, v in state.items()}
-        calls = state.pop("calls")
-        self._rollout = self._start(MemoryState.from_state_dict(state), calls)
+        calls, timestep = state.pop("calls"), state.pop("timestep")
+        self._rollout = self._start(MemoryState.from_state_dict(state), calls, timestep)
 
-    def _start(self, memory: MemoryState, calls: Tensor) -> RolloutState:
+    def _start(self, memory: MemoryState, calls: Tensor, timestep: Tensor) -> RolloutState:
         config = self.config
         ensemble = (config.ensemble_horizon, config.chunk_size) if config.action_ensemble else None
-        return RolloutState.start(memory, calls, config.n_action_steps, config.action_dim, ensemble)
+        sizes = (config.chunk_size, config.n_action_steps, config.action_dim, config.tokenizer_max_length)
+        return RolloutState.start(memory, calls, timestep, sizes, ensemble)
 
     def _rollout_for(self, batch_size: int, device) -> RolloutState:
         """The running state, started with empty banks for ``batch_size`` envs after a reset."""
         if self._rollout is None:
             calls = torch.zeros(batch_size, dtype=torch.long, device=device)
-            self._rollout = self._start(self.model.memory.empty_state(batch_size, device=device), calls)
+            memory = self.model.memory.empty_state(batch_size, device=device)
+            self._rollout = self._start(memory, calls, calls.float())
         elif self._rollout.batch_size != batch_size:
             raise ValueError(
                 f"Batch size changed from {self._rollout.batch_size} to {batch_size} without reset(): the "
@@ -326,44 +358,148 @@ class MemoryVLAPolicy(PreTrainedPolicy):
             return contextlib.nullcontext()
         return torch.autocast("cuda", dtype=getattr(torch, self.config.dtype))
 
+    def _start_new_episodes(self, tokens: Tensor, calling: Tensor | None = None) -> None:
+        """Rows that start new episodes now, their bank, queue and clock cleared (the others go on): those
+        whose instruction changed since their last call (``reset_on_task_change``: at once, their queued
+        actions dropped), and those of ``calling`` ([B] bool, the rows whose model call is due; None:
+        all) whose memory is ``reset_every_calls`` calls old."""
+        rollout, config = self._rollout, self.config
+        restart = torch.zeros_like(rollout.calls, dtype=torch.bool)  # [B]
+        if config.reset_on_task_change and tokens.shape == rollout.prompt.shape:
+            known = (rollout.prompt >= 0).all(dim=1)  # -1: no call since the reset, or a restored episode
+            restart |= known & (tokens != rollout.prompt).any(dim=1)
+        if config.reset_every_calls is not None:
+            due = rollout.calls >= config.reset_every_calls
+            restart |= due if calling is None else due & calling
+        if restart.any():
+            self._rollout = rollout.reset_rows(restart)
+
     @torch.no_grad()
-    def _model_call(self, batch: dict[str, Tensor], rows: Tensor | None = None, noise: Tensor | None = None):
+    def _model_call(
+        self,
+        batch: dict[str, Tensor],
+        rows: Tensor | None = None,
+        noise: Tensor | None = None,
+        executed: Tensor | None = None,
+        prefix: tuple[Tensor, Tensor] | None = None,
+    ) -> Tensor:
         """One model call for all rows, or for the rows ``rows`` only: a memory step and a sampled chunk
-        [B or len(rows), T, A]. The camera has been checked by the caller."""
+        [B or len(rows), T, A]. ``executed`` [B']: the actions each row executed since its previous call
+        (None: ``call_stride``, as ``select_action`` calls); the call's memory timestep is the last one's
+        plus executed / memory_stride (0 at a row's first call), the unit of training's frame / stride.
+        ``prefix``: (actions [B', T, A], weights [T]) for the sampler's prefix guidance. The camera has
+        been checked by the caller."""
         images = batch[self.config.camera_key]
         rollout = self._rollout_for(images.shape[0], images.device)
         tokens, mask = self._prompt(batch)
         if rows is not None:
             images, tokens, mask = (x.index_select(0, rows) for x in (images, tokens, mask))
-        memory, calls = rollout.rows(rows)
+        state = rollout.rows(rows)
+        if executed is None:
+            executed = torch.full_like(state.timestep, float(self.config.call_stride))
+        timestep = torch.where(state.calls > 0, state.timestep + executed / self.config.memory_stride, 0.0)
         with self._inference_autocast(images.device):
             p, c = self.model.cognition(images, tokens, mask)  # [B, N_p, d_p], [B, 1, d_c]
-            p, c, memory = self.model.memory(memory, p[:, None], c[:, None], calls.float()[:, None])
+            p, c, memory = self.model.memory(state.memory, p[:, None], c[:, None], timestep[:, None])
             chunk = self.model.action_expert.sample(
                 p[:, 0],
                 c[:, 0],
                 num_inference_steps=self.config.num_inference_steps,
                 cfg_scale=self.config.cfg_scale,
                 noise=noise,
+                prefix=None if prefix is None else prefix[0],
+                prefix_weights=None if prefix is None else prefix[1],
             )  # [B or len(rows), T, A], fp32; the bank stays fp32
-        self._rollout = rollout.called(rows, memory)
+        self._rollout = rollout.called(rows, memory, timestep, chunk, tokens)
         return chunk
 
-    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """[B, chunk_size, A] normalised actions for the current observation; one memory step."""
-        self._camera(batch, ndim=4)
-        return self._model_call(batch, noise=kwargs.get("noise"))
+    def supports_rtc(self) -> bool:
+        """Real-time chunking (lerobot-rollout ``--inference.type=rtc``): ``predict_action_chunk`` takes the
+        inference delay and the previous chunk's unexecuted actions."""
+        return True
+
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+        **kwargs,
+    ) -> Tensor:
+        """[B, chunk_size, A] normalised actions for the current observation; one memory step.
+
+        Real-time chunking (lerobot-rollout's RTC engine calls this whenever its queue runs low):
+        ``prev_chunk_left_over`` [H, A] or [B, H, A] is the previous chunk's unexecuted rest (normalised,
+        padded or cut to ``rtc_config.execution_horizon`` rows) and ``inference_delay`` the steps that will
+        execute while this call runs. The new chunk is sampled with prefix guidance
+        (``ActionExpert.sample``) towards the left-over, frozen over the delay and fading over the
+        execution horizon as ``rtc_config.prefix_attention_schedule`` says. The memory stays one step per
+        call, at the timestep training's unit gives it: the left-over's first action is the previous
+        chunk's j-th, so j actions were executed since that call began, and the timestep advances by
+        j / memory_stride (``RolloutState.executed_since_last_call``). Calls that come faster than the
+        stride write entries closer together in time than training did (the bank then spans fewer frames
+        before it consolidates); slower ones, further apart; the timesteps stay in the trained unit
+        either way. Without ``prev_chunk_left_over`` each call counts as ``call_stride`` actions.
+        """
+        episodes_started = self._episodes_started  # first: see the end
+        images = self._camera(batch, ndim=4)
+        self._rollout_for(images.shape[0], images.device)
+        self._start_new_episodes(self._prompt(batch)[0])
+        if prev_chunk_left_over is None:
+            chunk = self._model_call(batch, noise=kwargs.get("noise"))
+        else:
+            chunk = self._real_time_call(
+                batch, inference_delay or 0, prev_chunk_left_over, kwargs.get("noise")
+            )
+        # lerobot-rollout's RTC thread calls this while the strategy may reset the policy for the next
+        # episode: a call that a reset overtook leaves the new episodes an empty state, not its own (checked
+        # after writing it, so that no order of the two threads lets it through)
+        if self._episodes_started != episodes_started:
+            self._rollout = None
+        return chunk
+
+    def _real_time_call(
+        self, batch, delay: int, prev_chunk_left_over: Tensor, noise: Tensor | None
+    ) -> Tensor:
+        """The model call of a real-time-chunking step (see ``predict_action_chunk``)."""
+        images = batch[self.config.camera_key]
+        left_over = prev_chunk_left_over.to(images.device, torch.float32)
+        left_over = left_over.expand(images.shape[0], *left_over.shape) if left_over.ndim == 2 else left_over
+        if left_over.shape[0] != images.shape[0] or left_over.shape[2] != self.config.action_dim:
+            raise ValueError(
+                f"prev_chunk_left_over has shape {tuple(prev_chunk_left_over.shape)}; expected [H, "
+                f"{self.config.action_dim}] or [{images.shape[0]}, H, {self.config.action_dim}]."
+            )
+        executed = self._rollout.executed_since_last_call(left_over)  # [B]
+        return self._model_call(
+            batch, noise=noise, executed=executed, prefix=self._rtc_prefix(left_over, delay)
+        )
+
+    def _rtc_prefix(self, left_over: Tensor, delay: int) -> tuple[Tensor, Tensor]:
+        """The prefix guidance of a real-time-chunking call: the left-over [B, H, A] padded or cut to the
+        chunk [B, T, A], and LeRobot's RTC prefix weights [T] (ones over the delay, then the schedule's fall
+        to zero at the execution horizon, which is no longer than the left-over)."""
+        rtc = self.config.rtc_config or RTCConfig()
+        T = self.config.chunk_size
+        rows = min(left_over.shape[1], T)
+        prefix = left_over.new_zeros(left_over.shape[0], T, left_over.shape[2])
+        prefix[:, :rows] = left_over[:, :rows]
+        horizon = min(rtc.execution_horizon, rows)
+        weights = RTCProcessor(rtc).get_prefix_weights(delay, horizon, T).to(left_over.device)
+        return prefix, weights
 
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """[B, A]: the next queued action; the model is called whenever a row's queue runs empty."""
         images = self._camera(batch, ndim=4)
+        rollout = self._rollout_for(images.shape[0], images.device)
+        n = self.config.n_action_steps
+        calling = None if self.config.action_ensemble else rollout.queue_pos >= n  # [B] whose call is due
+        self._start_new_episodes(self._prompt(batch)[0], calling)
         if self.config.action_ensemble:
             chunk = self._model_call(batch, noise=kwargs.get("noise"))
             action, ensemble = self._rollout.ensemble.step(chunk, self.config.ensemble_alpha)
             self._rollout = dataclasses.replace(self._rollout, ensemble=ensemble)
             return action
-        n = self.config.n_action_steps
-        empty = self._rollout_for(images.shape[0], images.device).queue_pos >= n  # [B]
+        empty = self._rollout.queue_pos >= n  # [B]
         if empty.any():
             rows = None if empty.all() else empty.nonzero().squeeze(1)
             chunk = self._model_call(batch, rows, noise=kwargs.get("noise"))[:, :n]  # [B', n, A]

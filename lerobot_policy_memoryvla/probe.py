@@ -95,11 +95,18 @@ class MemoryCall:
     cognitive: StreamRead | None
 
 
+def unwrapped(policy):
+    """The ``MemoryVLAPolicy`` itself, also under a PEFT wrapper (a ``--peft`` adapter), whose ``model``
+    attribute names the wrapped policy rather than the policy's network."""
+    return policy.get_base_model() if hasattr(policy, "get_base_model") else policy
+
+
 class MemoryProbe:
-    """Records every inference call of ``policy`` (a ``MemoryVLAPolicy``) while attached (see module doc)."""
+    """Records every inference call of ``policy`` (a ``MemoryVLAPolicy``, PEFT-wrapped or not) while attached
+    (see module doc)."""
 
     def __init__(self, policy):
-        self.model = policy.model
+        self.model = unwrapped(policy).model
         self.calls: list[MemoryCall] = []
         self._images: Tensor | None = None
         self._pending: dict | None = None

@@ -2,6 +2,7 @@
 given to the policy as an ordinary transformers folder with ``--policy.llm_name_or_path``."""
 
 import json
+import re
 
 import pytest
 import torch
@@ -10,6 +11,7 @@ from transformers import AutoModelForCausalLM, AutoTokenizer
 
 from helpers import BIN, IMAGE_KEY, TINY_TRAIN, checkpoint, observation_batch, processors, run
 from lerobot_policy_memoryvla import MemoryVLAConfig, MemoryVLAPolicy
+from lerobot_policy_memoryvla.modeling_memoryvla import PEFT_FULLY_TRAINED, PEFT_TARGET_MODULES
 from lerobot_policy_memoryvla.processor_memoryvla import PROMPT_TEMPLATE
 
 
@@ -116,4 +118,43 @@ def test_lerobot_trains_and_evaluates_with_the_pretrained_lm(smollm2, tmp_path):
         f"--output_dir={tmp_path / 'eval'}",
     )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    # LoRA on the checkpoint through lerobot-train --peft, the policy's default targets, then lerobot-eval of
+    # the adapter
+    tuned = run(
+        str(BIN / "lerobot-train"),
+        f"--policy.path={saved}",
+        "--peft.method_type=LORA",
+        "--peft.r=4",
+        "--dataset.repo_id=local/data",
+        f"--dataset.root={tmp_path / 'data'}",
+        f"--output_dir={tmp_path / 'lora'}",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--steps=2",
+        "--save_freq=2",
+        "--wandb.enable=false",
+    )
+    log = tuned.stdout + tuned.stderr
+    learnable, total = (
+        int(re.search(rf"{name}=(\d+)", log).group(1))
+        for name in ("num_learnable_params", "num_total_params")
+    )
+    assert 0 < learnable < total  # the adapters and the fully trained new modules only
+    adapter = checkpoint(tmp_path / "lora")
+    assert (adapter / "adapter_model.safetensors").exists() and (adapter / "adapter_config.json").exists()
+    adapter_config = json.loads((adapter / "adapter_config.json").read_text())
+    assert adapter_config["target_modules"] == PEFT_TARGET_MODULES  # the policy's defaults
+    assert adapter_config["modules_to_save"] == list(PEFT_FULLY_TRAINED)
+    run(
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={adapter}",
+        "--policy.device=cpu",
+        "--env.type=memory_suite",
+        "--env.task=ShellGame",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={tmp_path / 'eval_lora'}",
+    )
+    info = json.loads((tmp_path / "eval_lora" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
