@@ -201,6 +201,10 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         # Full resets so far: a model call that a reset overtook (lerobot-rollout's RTC thread infers while
         # the strategy resets the engine for the next episode) does not write its episode's state back.
         self._episodes_started = 0
+        # The camera frames of the last inference call, and of the last call before the last full reset:
+        # LeRobot's RTC engine may start the next episode's first call on the finished episode's frame.
+        self._last_frames: Tensor | None = None
+        self._finished_frames: Tensor | None = None
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: MemoryVLAConfig | None = None, **kwargs):
@@ -270,7 +274,8 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         real-time-chunking thread, keeps its result out of the new episodes).
         """
         if env_ids is None or self._rollout is None:
-            self._episodes_started += 1  # before the state is cleared: see _model_call
+            self._episodes_started += 1  # before the state is cleared: see predict_action_chunk
+            self._finished_frames, self._last_frames = self._last_frames, None
             self._rollout = None
             return
         rows = torch.zeros(self._rollout.batch_size, dtype=torch.bool, device=self._rollout.calls.device)
@@ -439,11 +444,23 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         stride write entries closer together in time than training did (the bank then spans fewer frames
         before it consolidates); slower ones, further apart; the timesteps stay in the trained unit
         either way. Without ``prev_chunk_left_over`` each call counts as ``call_stride`` actions.
+
+        The engine keeps its last observation across its reset, so an episode's first call may see the
+        finished episode's last frame: a first call on exactly that frame returns its chunk but writes
+        nothing, and the episode's memory starts at its first fresh frame.
         """
         episodes_started = self._episodes_started  # first: see the end
         images = self._camera(batch, ndim=4)
-        self._rollout_for(images.shape[0], images.device)
+        fresh = self._rollout_for(images.shape[0], images.device)
         self._start_new_episodes(self._prompt(batch)[0])
+        finished = self._finished_frames
+        stale = (
+            finished is not None
+            and finished.shape == images.shape
+            and bool((self._rollout.calls == 0).all())
+            and torch.equal(finished, images)
+        )
+        self._last_frames = images
         if prev_chunk_left_over is None:
             chunk = self._model_call(batch, noise=kwargs.get("noise"))
         else:
@@ -455,6 +472,8 @@ class MemoryVLAPolicy(PreTrainedPolicy):
         # after writing it, so that no order of the two threads lets it through)
         if self._episodes_started != episodes_started:
             self._rollout = None
+        elif stale:
+            self._rollout = fresh
         return chunk
 
     def _real_time_call(
@@ -470,27 +489,30 @@ class MemoryVLAPolicy(PreTrainedPolicy):
                 f"{self.config.action_dim}] or [{images.shape[0]}, H, {self.config.action_dim}]."
             )
         executed = self._rollout.executed_since_last_call(left_over)  # [B]
-        return self._model_call(
-            batch, noise=noise, executed=executed, prefix=self._rtc_prefix(left_over, delay)
-        )
+        prefix = self._rtc_prefix(left_over, delay, self.config.chunk_size - executed)
+        return self._model_call(batch, noise=noise, executed=executed, prefix=prefix)
 
-    def _rtc_prefix(self, left_over: Tensor, delay: int) -> tuple[Tensor, Tensor]:
+    def _rtc_prefix(self, left_over: Tensor, delay: int, rest: Tensor) -> tuple[Tensor, Tensor]:
         """The prefix guidance of a real-time-chunking call: the left-over [B, H, A] padded or cut to the
-        chunk [B, T, A], and LeRobot's RTC prefix weights [T] (ones over the delay, then the schedule's fall
-        to zero at the execution horizon, which is no longer than the left-over)."""
+        chunk [B, T, A], and LeRobot's RTC prefix weights [B, T] (ones over the delay, then the schedule's
+        fall to zero at the execution horizon), zero past each row's ``rest`` [B], the actions its last
+        chunk really had left: LeRobot pads a shorter rest with zeros, which are not actions to follow
+        (with a delay measured long, a frozen prefix over the padding would stop the arm mid-chunk)."""
         rtc = self.config.rtc_config or RTCConfig()
         T = self.config.chunk_size
         rows = min(left_over.shape[1], T)
         prefix = left_over.new_zeros(left_over.shape[0], T, left_over.shape[2])
         prefix[:, :rows] = left_over[:, :rows]
         horizon = min(rtc.execution_horizon, rows)
-        weights = RTCProcessor(rtc).get_prefix_weights(delay, horizon, T).to(left_over.device)
-        return prefix, weights
+        weights = RTCProcessor(rtc).get_prefix_weights(delay, horizon, T).to(left_over.device)  # [T]
+        real = torch.arange(T, device=left_over.device)[None] < rest.clamp(max=rows)[:, None]  # [B, T]
+        return prefix, weights[None] * real
 
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """[B, A]: the next queued action; the model is called whenever a row's queue runs empty."""
         images = self._camera(batch, ndim=4)
         rollout = self._rollout_for(images.shape[0], images.device)
+        self._last_frames = images
         n = self.config.n_action_steps
         calling = None if self.config.action_ensemble else rollout.queue_pos >= n  # [B] whose call is due
         self._start_new_episodes(self._prompt(batch)[0], calling)

@@ -259,7 +259,7 @@ def test_lerobots_async_policy_server_does_not_serve_plugin_policies():
 def test_a_call_that_a_reset_overtook_leaves_the_new_episode_an_empty_memory():
     """lerobot-rollout's RTC thread may be inside predict_action_chunk when the strategy resets the policy."""
     policy = make_policy(**NO_CROP).eval()
-    frames = episode(policy, 2, batch_size=1)
+    frames = episode(policy, 3, batch_size=1)
     with torch.inference_mode():
         policy.predict_action_chunk(frames[0])
         cognition = policy.model.cognition.forward
@@ -267,7 +267,7 @@ def test_a_call_that_a_reset_overtook_leaves_the_new_episode_an_empty_memory():
         policy.predict_action_chunk(frames[1])  # the episode ends while this call runs
         policy.model.cognition.forward = cognition
         assert policy.rollout is None  # the next episode starts empty, without the stale call's entry
-        policy.predict_action_chunk(frames[1])
+        policy.predict_action_chunk(frames[2])
     assert policy.rollout.calls.tolist() == [1] and policy.rollout.memory.cognitive.lengths.tolist() == [1]
 
 
@@ -293,9 +293,11 @@ def test_each_rollout_strategy_clears_the_memory_where_it_resets_the_engine_and_
     tmp_path, monkeypatch, strategy
 ):
     """lerobot-rollout in process (sync inference, the simulated arm), every full reset of the policy
-    counted; dagger needs a teleoperator and is not run (docs/deployment.md reads its resets)."""
+    counted; dagger needs a teleoperator and is not run (docs/deployment.md reads its resets). The episodic
+    run also shows each episode as one scene played to its end and recorded."""
     import sys
 
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.scripts.lerobot_rollout import rollout
 
     from lerobot_policy_memoryvla import MemoryVLAPolicy
@@ -307,8 +309,11 @@ def test_each_rollout_strategy_clears_the_memory_where_it_resets_the_engine_and_
         return reset(self, env_ids)
 
     monkeypatch.setattr(MemoryVLAPolicy, "reset", counted)
+    log = tmp_path / "outcomes.jsonl"
     args = [
         "--robot.type=memory_suite_arm",
+        "--robot.seed=100000",
+        f"--robot.outcome_log={log}",
         f"--policy.path={saved_front_camera_policy(tmp_path / 'policy')}",
         f"--strategy.type={strategy}",
         "--inference.type=sync",
@@ -316,36 +321,43 @@ def test_each_rollout_strategy_clears_the_memory_where_it_resets_the_engine_and_
         "--play_sounds=false",
         "--device=cpu",
     ]
-    if strategy == "base":
-        args.append("--duration=3")
-    else:
+    if strategy != "base":  # the others record
         args += [
-            "--duration=3",
             f"--dataset.repo_id=local/rollout_{strategy}",
             f"--dataset.root={tmp_path / 'rollout'}",
             "--dataset.single_task=Touch the cup that hides the ball.",
             "--dataset.push_to_hub=false",
             "--dataset.num_episodes=2",
-            "--dataset.episode_time_s=1",
+            "--dataset.episode_time_s=2.5",  # 50 ticks: ShellGame's 40 steps, then the arm holds
             "--dataset.reset_time_s=0",
         ]
+    if strategy != "episodic":
+        args.append("--duration=3")
     monkeypatch.setattr(sys, "argv", ["lerobot-rollout", *args])
     rollout()
     assert resets == [None] * RESETS[strategy]
+    if strategy == "episodic":
+        lines = [json.loads(line) for line in log.read_text().splitlines()]
+        # each episode one scene from the next seed, played to its end, the policy reset between them
+        assert [(x["seed"], x["finished"], x["steps"]) for x in lines] == [
+            (100000, True, 40),
+            (100001, True, 40),
+        ]
+        recorded = LeRobotDataset(f"local/rollout_{strategy}", root=tmp_path / "rollout")
+        assert recorded.meta.total_episodes == 2
+        assert {"observation.images.front", "observation.state", "action"} <= set(recorded.meta.features)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("inference", ["sync", "rtc"])
-def test_lerobot_rollout_drives_the_simulated_arm_episode_by_episode_and_records_them(tmp_path, inference):
+def test_lerobot_rollout_with_real_time_chunking_drives_the_arm_episode_by_episode_and_records_them(tmp_path):
+    """The lerobot-rollout CLI itself, its RTC engine's thread calling predict_action_chunk (the sync engine
+    runs through the same CLI code in the strategy test above)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from helpers import BIN, run
 
     saved_front_camera_policy(tmp_path / "policy")
     log = tmp_path / "outcomes.jsonl"
-    options = (
-        ["--inference.queue_threshold=4", "--inference.rtc.execution_horizon=6"] if inference == "rtc" else []
-    )
     run(
         str(BIN / "lerobot-rollout"),
         "--robot.type=memory_suite_arm",
@@ -353,8 +365,9 @@ def test_lerobot_rollout_drives_the_simulated_arm_episode_by_episode_and_records
         f"--robot.outcome_log={log}",
         f"--policy.path={tmp_path / 'policy'}",
         "--strategy.type=episodic",
-        f"--inference.type={inference}",
-        *options,
+        "--inference.type=rtc",
+        "--inference.queue_threshold=4",
+        "--inference.rtc.execution_horizon=6",
         "--fps=20",
         "--dataset.repo_id=local/rollout_shellgame",
         f"--dataset.root={tmp_path / 'rollout'}",
@@ -375,3 +388,35 @@ def test_lerobot_rollout_drives_the_simulated_arm_episode_by_episode_and_records
     recorded = LeRobotDataset("local/rollout_shellgame", root=tmp_path / "rollout")
     assert recorded.meta.total_episodes == 2
     assert {"observation.images.front", "observation.state", "action"} <= set(recorded.meta.features)
+
+
+def test_the_padding_of_a_short_left_over_is_not_a_prefix_to_follow():
+    """LeRobot pads a left-over shorter than the execution horizon with zeros; with a long measured delay
+    the frozen prefix would reach into them and stop the arm mid-chunk."""
+    policy = make_policy(num_inference_steps=5, **NO_CROP).eval()
+    frames = episode(policy, 2, batch_size=1)
+    with torch.inference_mode():
+        first = policy.predict_action_chunk(frames[0], noise=noise_for(policy, 1, 0))
+        left_over = torch.cat([first[0, 6:], torch.zeros(6, 7)])  # 2 real actions, padded to 8
+        prefix, weights = policy._rtc_prefix(left_over[None], 6, torch.tensor([2.0]))
+        assert weights[0, :2].tolist() == [1.0, 1.0] and weights[0, 2:].abs().sum() == 0
+        chunk = policy.predict_action_chunk(
+            frames[1], inference_delay=6, prev_chunk_left_over=left_over, noise=noise_for(policy, 1, 1)
+        )
+    torch.testing.assert_close(chunk[0, :2], first[0, 6:], atol=1e-5, rtol=0)  # the real rest: frozen
+    assert chunk[0, 2:6].abs().max() > 1e-2  # not pinned to the padding's zeros
+
+
+def test_a_first_call_on_the_finished_episodes_last_frame_writes_nothing():
+    """LeRobot's RTC engine keeps its last observation across the reset between episodes."""
+    policy = make_policy(**NO_CROP).eval()
+    frames = episode(policy, 3, batch_size=1)
+    with torch.inference_mode():
+        policy.predict_action_chunk(frames[0])
+        policy.predict_action_chunk(frames[1])  # the finished episode's last frame
+        policy.reset()
+        chunk = policy.predict_action_chunk(frames[1])  # the new episode's first call, on that frame
+        assert chunk.shape == (1, 8, 7) and policy.rollout.calls.tolist() == [0]
+        assert policy.rollout.memory.cognitive.lengths.tolist() == [0]  # nothing of the old scene stored
+        policy.predict_action_chunk(frames[2])  # the first fresh frame: the episode's first memory step
+    assert policy.rollout.calls.tolist() == [1] and policy.rollout.timestep.tolist() == [0.0]

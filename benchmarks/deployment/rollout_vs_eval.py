@@ -111,9 +111,8 @@ def simulated_rtc(
     """Real-time chunking with a latency of ``delay`` control steps, in process (see the module doc); the
     arm's outcomes go to ``log``."""
     policy = MemoryVLAPolicy.from_pretrained(policy_path).eval()
-    policy.config.rtc_config = RTCConfig(
-        execution_horizon=policy.config.chunk_size, prefix_attention_schedule=schedule
-    )
+    horizon = policy.config.chunk_size
+    policy.config.rtc_config = RTCConfig(execution_horizon=horizon, prefix_attention_schedule=schedule)
     pre, post = make_pre_post_processors(
         policy.config, pretrained_path=str(policy_path),
         preprocessor_overrides={"rename_observations_processor": {"rename_map": CAMERA}},
@@ -136,6 +135,9 @@ def simulated_rtc(
                     break
                 if queue.qsize() <= threshold:
                     index, left_over = queue.get_action_index(), queue.get_left_over()
+                    if left_over is not None:  # as the RTC engine hands it over: cut or zero-padded to H
+                        pad = left_over.new_zeros(max(0, horizon - len(left_over)), left_over.shape[1])
+                        left_over = torch.cat([left_over, pad])[:horizon]
                     frame = build_dataset_frame(features, arm.get_observation(), prefix="observation")
                     batch = pre(
                         prepare_observation_for_inference(frame, torch.device("cpu"), instruction, arm.name)
