@@ -6,9 +6,10 @@ through the joint self-attention); every block also cross-attends to the project
 tokens p~ ("perception attention"). Noise schedules and DDIM sampling come from diffusers.
 
 The perception attention's keys and values depend on p~ only, not on the noisy chunk or the diffusion
-step: they are computed once per model call (``DiffusionTransformer.perception_keys_values``) and shared by
-its 10 DDIM steps and both classifier-free-guidance branches (at the paper's sizes they were two thirds of
-the DiT's FLOPs when each of the 20 passes recomputed them), and once per training sample for its
+step: the sampler computes them once per model call (``DiffusionTransformer.perception_keys_values``) and
+shares them across its 10 DDIM steps and both classifier-free-guidance branches (at the paper's sizes they
+were two thirds of the DiT's FLOPs when each of the 20 passes recomputed them). In training each block
+computes them inside its own forward (where FSDP has gathered its weights), once per sample for its
 repeated diffusion draws.
 """
 
@@ -69,9 +70,10 @@ class DiTBlock(nn.Module):
     """x += SelfAttn(LN1 x); x += CrossAttn(LN3 x, P, P); x += MLP(LN2 x).
 
     The cross-attention's weights live in an ``nn.MultiheadAttention`` (its parameter names are the
-    checkpoints'), applied here in two halves: the keys and values of P once per call
-    (``perception_keys_values``), the queries and the output per pass (``_perceive``); the same math, scale
-    1/sqrt(head_dim), no dropout.
+    checkpoints'), applied here in two halves: the keys and values of P (``perception_keys_values``), and
+    the queries and the output (``_perceive``); the same math, scale 1/sqrt(head_dim), no dropout.
+    ``forward`` takes either P itself (the keys computed there, in the block's forward, as FSDP needs) or
+    its keys and values computed once before (the sampler's, outside FSDP).
     """
 
     def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float, perception_attention: bool):
@@ -114,11 +116,18 @@ class DiTBlock(nn.Module):
         read = rearrange(read, "r b h n d -> (r b) n (h d)")  # [R*B, 1+T, hidden]
         return self.perception_attention.out_proj(read)
 
-    def forward(self, x: Tensor, perception_kv: tuple[Tensor, Tensor] | None) -> Tensor:
-        # x: [B, 1+T, hidden]; perception_kv: this block's keys and values of the perceptual tokens
+    def forward(
+        self,
+        x: Tensor,
+        perception: Tensor | None = None,
+        perception_kv: tuple[Tensor, Tensor] | None = None,
+    ) -> Tensor:
+        # x: [R*B, 1+T, hidden]; perception: [B, N_p, hidden] the projected perceptual tokens, or
+        # perception_kv: their keys and values [B, heads, N_p, head_dim], for the R stacked copies of B rows
         x = x + self.attn(self.norm1(x))
         if self.perception_attention is not None:
-            x = x + self._perceive(x, *perception_kv)
+            keys, values = perception_kv or self.perception_keys_values(perception)
+            x = x + self._perceive(x, keys, values)
         return x + self.mlp(self.norm2(x))
 
 
@@ -210,17 +219,25 @@ class DiffusionTransformer(nn.Module):
         noisy_actions: Tensor,
         t: Tensor,
         cognition: Tensor,
-        perception_kv: PerceptionKV,
+        perception: Tensor | None = None,
         drop: Tensor | None = None,
+        *,
+        perception_kv: PerceptionKV = None,
     ) -> Tensor:
-        # noisy_actions: [R*B, T, A]; t: [R*B]; cognition: [R*B, d_c]; perception_kv: perception_keys_values'
-        # of B rows, shared by the R stacked copies of them (R = 1: one row each)
-        condition = self.t_embedder(t) + self.cognition_embedder(cognition, drop)  # [B, hidden]
-        x = torch.cat([condition[:, None], self.x_embedder(noisy_actions)], dim=1)  # [B, 1+T, hidden]
-        x = x + self.positional_embedding  # [B, 1+T, hidden]
+        """eps [R*B, T, A] for noisy_actions [R*B, T, A] at diffusion steps t [R*B], conditioned on cognition
+        [R*B, d_c] and on B rows of fused perceptual tokens, shared by the R stacked copies of them (copy r of
+        row b at r*B + b; R = 1: one row each): ``perception`` [B, N_p, d_p] itself (each block computes its
+        keys and values in its forward), or ``perception_kv``, ``perception_keys_values``' of them (computed
+        once for every pass of a call). ``drop`` [R*B]: rows conditioned on the unconditional token."""
+        condition = self.t_embedder(t) + self.cognition_embedder(cognition, drop)  # [R*B, hidden]
+        x = torch.cat([condition[:, None], self.x_embedder(noisy_actions)], dim=1)  # [R*B, 1+T, hidden]
+        x = x + self.positional_embedding  # [R*B, 1+T, hidden]
+        projected = None
+        if perception_kv is None and self.perception_embedder is not None:
+            projected = self.perception_embedder(perception)  # [B, N_p, hidden]
         for i, block in enumerate(self.blocks):
-            x = block(x, None if perception_kv is None else perception_kv[i])
-        return self.final_layer(x[:, 1:])  # [B, T, A]
+            x = block(x, projected, None if perception_kv is None else perception_kv[i])
+        return self.final_layer(x[:, 1:])  # [R*B, T, A]
 
 
 class ActionExpert(nn.Module):
@@ -293,7 +310,7 @@ class ActionExpert(nn.Module):
             noisy,
             timesteps.flatten(),
             repeat(c[:, 0], "b d -> (r b) d", r=R),
-            self.net.perception_keys_values(p),  # B rows: the R draws share a sample's keys and values
+            p,  # B rows: the R draws share each sample's keys and values
             drop.flatten(),
         )  # [R*B, T, A]
         error = F.mse_loss(eps.float(), noise.float(), reduction="none").mean(-1)  # [R*B, T]
@@ -354,7 +371,9 @@ class ActionExpert(nn.Module):
         alphas = self.sampler.alphas_cumprod.to(p.device)  # [num_train_timesteps]
         for t in self.sampler.timesteps:
             model_in = torch.cat([x, x]) if guided else x  # [B or 2B, T, A]
-            eps = self.net(model_in, t.expand(model_in.shape[0]), cognition, perception_kv, drop).float()
+            eps = self.net(
+                model_in, t.expand(model_in.shape[0]), cognition, drop=drop, perception_kv=perception_kv
+            ).float()
             if guided:
                 eps_c, eps_u = eps.chunk(2)
                 eps = eps_u + cfg_scale * (eps_c - eps_u)

@@ -38,9 +38,7 @@ def test_paper_size_parameter_count(perception, expected):
 def test_shapes_and_zero_initialised_output():
     expert = make_expert()
     p, c = conditions()
-    eps = expert.net(
-        torch.randn(3, T, A), torch.tensor([0, 5, 99]), c[:, 0], expert.net.perception_keys_values(p)
-    )
+    eps = expert.net(torch.randn(3, T, A), torch.tensor([0, 5, 99]), c[:, 0], p)
     assert eps.shape == (3, T, A)
     assert torch.count_nonzero(eps) == 0  # zero-initialised final layer
     for block in expert.net.blocks:
@@ -61,8 +59,7 @@ def test_perception_attention_reads_the_perceptual_tokens():
         randomize_(expert)
         p, c = conditions()
         x, t = torch.randn(3, T, A), torch.tensor([1, 2, 3])
-        kv, shifted = expert.net.perception_keys_values(p), expert.net.perception_keys_values(p + 1.0)
-        changed = not torch.allclose(expert.net(x, t, c[:, 0], kv), expert.net(x, t, c[:, 0], shifted))
+        changed = not torch.allclose(expert.net(x, t, c[:, 0], p), expert.net(x, t, c[:, 0], p + 1.0))
         assert changed == perception
 
 
@@ -142,10 +139,10 @@ def test_cfg_scale_one_is_the_conditional_branch_alone():
     noise = torch.randn(3, T, A)
     guided_1 = expert.sample(p, c, cfg_scale=1.0, noise=noise, num_inference_steps=5)
     # The same DDIM loop by hand with the conditional branch only.
-    x, kv = noise, expert.net.perception_keys_values(p)
+    x = noise
     expert.sampler.set_timesteps(5)
     for t in expert.sampler.timesteps:
-        x = expert.sampler.step(expert.net(x, t.expand(3), c[:, 0], kv), t, x).prev_sample
+        x = expert.sampler.step(expert.net(x, t.expand(3), c[:, 0], p), t, x).prev_sample
     torch.testing.assert_close(guided_1, x)
     # The unconditional token matters only when guiding.
     with torch.no_grad():

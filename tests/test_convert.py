@@ -245,8 +245,7 @@ def test_memoryvla_conversion_reproduces_the_authors_forward(converted_memoryvla
     noisy, t = torch.randn(2, CHUNK, 7), torch.tensor([3, 77])
     cond, perception = torch.randn(2, DC), torch.randn(2, 16, DP)
     with torch.no_grad():
-        net = model.action_expert.net
-        eps = net(noisy, t, cond, net.perception_keys_values(perception))
+        eps = model.action_expert.net(noisy, t, cond, perception)
     torch.testing.assert_close(eps, reference_dit(raw, noisy, t, cond, perception), atol=1e-4, rtol=1e-4)
 
 
@@ -280,8 +279,7 @@ def test_cogact_conversion_keeps_its_vlm_and_dit(tmp_path):
     model = policy.model
     noisy, t, cond = torch.randn(2, CHUNK, 7), torch.tensor([5, 50]), torch.randn(2, DC)
     with torch.no_grad():  # fresh perception attention starts as a no-op: CogACT's DiT exactly
-        net = model.action_expert.net
-        eps = net(noisy, t, cond, net.perception_keys_values(torch.randn(2, 16, DP)))
+        eps = model.action_expert.net(noisy, t, cond, torch.randn(2, 16, DP))
     torch.testing.assert_close(eps, reference_dit(raw, noisy, t, cond, None), atol=1e-4, rtol=1e-4)
     images = torch.rand(1, 3, 64, 64)
     tokens, mask = torch.tensor([[256, 70, 71, 72, 257, 258]]), torch.tensor([[1, 1, 1, 1, 1, 0]])

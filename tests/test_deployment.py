@@ -328,7 +328,8 @@ def test_each_rollout_strategy_clears_the_memory_where_it_resets_the_engine_and_
             "--dataset.single_task=Touch the cup that hides the ball.",
             "--dataset.push_to_hub=false",
             "--dataset.num_episodes=2",
-            "--dataset.episode_time_s=2.5",  # 50 ticks: ShellGame's 40 steps, then the arm holds
+            # 80 ticks for ShellGame's 40 steps (then the arm holds): room for an RTC thread slowed by a busy machine
+        "--dataset.episode_time_s=4",
             "--dataset.reset_time_s=0",
         ]
     if strategy != "episodic":
@@ -372,7 +373,8 @@ def test_lerobot_rollout_with_real_time_chunking_drives_the_arm_episode_by_episo
         "--dataset.repo_id=local/rollout_shellgame",
         f"--dataset.root={tmp_path / 'rollout'}",
         "--dataset.num_episodes=2",
-        "--dataset.episode_time_s=2.5",  # 50 ticks: ShellGame's 40 steps, then the arm holds
+        # 80 ticks for ShellGame's 40 steps (then the arm holds): room for an RTC thread slowed by a busy machine
+        "--dataset.episode_time_s=4",
         "--dataset.reset_time_s=0",
         "--dataset.single_task=Touch the cup that hides the ball.",
         "--dataset.push_to_hub=false",

@@ -33,8 +33,8 @@ def recomputing(expert: ActionExpert, p, c, noise, steps: int, cfg_scale: float)
     drop = torch.arange(2 * B, device=p.device) >= B
     expert.sampler.set_timesteps(steps, device=p.device)
     for t in expert.sampler.timesteps:
-        kv = expert.net.perception_keys_values(perception)  # per pass, for both branches
-        eps = expert.net(torch.cat([x, x]), t.expand(2 * B), cognition, kv, drop).float()
+        # the tokens themselves: each block projects them in its forward, at every pass, for both branches
+        eps = expert.net(torch.cat([x, x]), t.expand(2 * B), cognition, perception, drop).float()
         eps_c, eps_u = eps.chunk(2)
         x = expert.sampler.step(eps_u + cfg_scale * (eps_c - eps_u), t, x).prev_sample
     return x
