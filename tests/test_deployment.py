@@ -329,7 +329,7 @@ def test_each_rollout_strategy_clears_the_memory_where_it_resets_the_engine_and_
             "--dataset.push_to_hub=false",
             "--dataset.num_episodes=2",
             # 80 ticks for ShellGame's 40 steps (then the arm holds): room for an RTC thread slowed by a busy machine
-        "--dataset.episode_time_s=4",
+            "--dataset.episode_time_s=4",
             "--dataset.reset_time_s=0",
         ]
     if strategy != "episodic":
