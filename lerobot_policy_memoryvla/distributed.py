@@ -23,6 +23,7 @@ from collections import defaultdict
 import torch
 from accelerate import init_empty_weights
 from accelerate.state import AcceleratorState, is_initialized
+from timm.models import VisionTransformer
 from torch import nn
 
 
@@ -84,9 +85,9 @@ def fsdp_unit_classes(policy: nn.Module) -> list[str]:
     model = policy.model
     names = [type(model.action_expert.net.blocks[0]).__name__, type(model.memory).__name__]
     names += list(getattr(model.cognition.llm, "_no_split_modules", None) or [])
-    vision = model.cognition.vision_backbone
-    for featurizer in (vision.dino_featurizer, vision.siglip_featurizer):
-        names.append(type(featurizer.blocks[0]).__name__)
+    for featurizer in model.cognition.vision_backbone.featurizers.values():
+        if isinstance(featurizer, VisionTransformer):  # a CNN backbone stays in the root unit
+            names.append(type(featurizer.blocks[0]).__name__)
     return sorted(set(names))
 
 

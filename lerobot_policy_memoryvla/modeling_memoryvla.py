@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from .action_expert import ActionExpert
 from .checkpoints import check_checkpoint, load_starting_points
-from .cognition import DinoSigLIPBackbone, VisionLanguageCognition, build_featurizer, build_llm
+from .cognition import CNNBackbone, DinoSigLIPBackbone, VisionLanguageCognition, build_featurizer, build_llm
 from .configuration_memoryvla import MemoryVLAConfig
 from .distributed import (
     fp32_fsdp_reductions_and_buffers,
@@ -46,17 +46,27 @@ class MemoryVLA(nn.Module):
         super().__init__()
         # Backbone and LLM weights from timm / the hub, unless a converted VLM replaces them afterwards.
         load = load_pretrained_weights and config.pretrained_vlm is None
-        vision = DinoSigLIPBackbone(
-            build_featurizer(config.dino_backbone, config.dino_kwargs, config.dino_weights if load else None),
-            build_featurizer(
-                config.siglip_backbone, config.siglip_kwargs, config.siglip_weights if load else None
-            ),
-        )
+        if config.cnn_backbone is not None:
+            vision = CNNBackbone(
+                config.cnn_backbone,
+                config.cnn_stride,
+                config.image_size,
+                config.cnn_weights if load else None,
+            )
+        else:
+            vision = DinoSigLIPBackbone(
+                build_featurizer(
+                    config.dino_backbone, config.dino_kwargs, config.dino_weights if load else None
+                ),
+                build_featurizer(
+                    config.siglip_backbone, config.siglip_kwargs, config.siglip_weights if load else None
+                ),
+            )
         llm = build_llm(config.llm_config, config.llm_name_or_path if load else None)
         if config.gradient_checkpointing:
             llm.gradient_checkpointing_enable()
         if config.vision_gradient_checkpointing:
-            for featurizer in (vision.dino_featurizer, vision.siglip_featurizer):
+            for featurizer in vision.featurizers.values():
                 featurizer.set_grad_checkpointing(True)
         self.cognition = VisionLanguageCognition(
             vision, llm, config.perceptual_dim, config.perceptual_squeeze_dim

@@ -27,8 +27,7 @@ def _count(module: torch.nn.Module | None) -> int:
 def component_counts(model: MemoryVLA) -> dict[str, int]:
     cognition = model.cognition
     counts = {
-        "dino": _count(cognition.vision_backbone.dino_featurizer),
-        "siglip": _count(cognition.vision_backbone.siglip_featurizer),
+        **{name: _count(featurizer) for name, featurizer in cognition.vision_backbone.featurizers.items()},
         "projector": _count(cognition.projector),
         "llm": _count(cognition.llm),
         "se_compression": _count(cognition.perceptual_compression),

@@ -87,6 +87,60 @@ def test_a_mikasa_row_is_named_by_its_camera_answer_and_vision_lr():
     key = row_key("T", "wrist", 1e-4, told=True)
     assert key == "T, wrist camera, told the answer, vision lr 0.0001"
     assert dataset_key(key) == "T, wrist camera, told the answer"  # one recording for every vision lr
+    eyes = row_key("T", "wrist", cnn_stride=8)
+    assert eyes == "T, wrist camera, EfficientNet-Lite0 ImageNet (not the paper's ViTs), stride 8"
+    assert dataset_key(eyes) == "T, wrist camera"  # and for every backbone
+
+
+def test_the_protocol_rows_pair_memory_and_no_memory_on_the_same_episodes():
+    from benchmarks.mikasa.memory_vs_none import mcnemar, protocol_rows
+
+    def row(successes: list[bool], far: list[bool], outcomes: dict, told: bool = False) -> dict:
+        per_episode = {str(100 + i): s for i, s in enumerate(successes)}
+        n = len(successes)
+        return {
+            "success": 100 * sum(successes) / n,
+            "interval": (0.0, 100.0),
+            "episodes": n,
+            "outcomes": outcomes,
+            "per_episode": per_episode,
+            "no head start seeds": ["100", "101"],
+            "by cue length": {"first call all no-op": {"episodes": 2, "success": 50.0}},
+            "far seeds": {
+                "success": 100 * sum(far) / len(far),
+                "per_episode": {str(900 + i): s for i, s in enumerate(far)},
+            },
+        }
+
+    split = {"success": 50.0, "right target not held": 10.0, "wrong target": 20.0, "none reached": 20.0}
+    memory = row([True, False, True, True], [True, True], split)
+    none = row([False, False, True, False], [False, True], split)
+    tasks = {
+        "ShellGameTouch-VLA-v0, wrist camera": {
+            "memory": memory,
+            "no memory": none,
+            "memory, training seed 7": memory,
+        },
+        "ShellGameTouch-VLA-v0, wrist camera, told the answer": {"memory": {**memory, "success": 80.0}},
+    }
+    result = protocol_rows(tasks)
+    rows = {(r["variant"], r["training_seed"]): r for r in result["rows"]}
+    assert set(rows) == {("memory", 1000), ("no memory", 1000), ("memory", 7)}  # the told row is a bound
+    first = rows[("memory", 1000)]
+    assert first["settings"] == "wrist camera" and first["successes"] == 3 and first["success_rate"] == 75.0
+    assert first["told_bound"] == 80.0 and rows[("no memory", 1000)]["told_bound"] is None
+    assert first["right_first_share"] == pytest.approx(100 * 60 / 80)  # of the 80% that reach a target
+    assert first["far_seeds_success_rate"] == 100.0 and first["no_head_start_success_rate"] == 50.0
+    (comparison,) = result["comparisons"]  # seed 7 has no no-memory partner
+    # 6 paired episodes: memory alone succeeds in 3 (101 fails for both; 102 and 901 succeed for both)
+    assert comparison["paired_episodes"] == 6 and comparison["memory_only"] == 3
+    assert comparison["no_memory_only"] == 0 and comparison["gap_points"] == 50.0
+    assert comparison["mcnemar_p"] == pytest.approx(0.25)  # 2 * 0.5 ** 3
+    assert (
+        comparison["no_head_start"]["paired_episodes"] == 2
+        and comparison["no_head_start"]["memory_only"] == 1
+    )
+    assert mcnemar({"1": True}, {"1": True})["mcnemar_p"] == 1.0  # no discordant pair
 
 
 @pytest.mark.slow
@@ -190,6 +244,7 @@ def test_the_mikasa_benchmark_records_trains_and_lerobot_evals_a_memory_policy_t
     (line,) = [json.loads(x) for x in Path(f"{evaluation}_outcomes.jsonl").read_text().splitlines()]
     assert line["seed"] == 4242424242 and line["outcome"] in OUTCOMES  # the seed reached the env
     assert info["overall"]["pc_success"] == 100.0 * line["success"] == row["success"]
+    assert row["per_episode"] == {"4242424242": line["success"]}  # what the paired tests pair
     assert "'told_answer': True" in Path(f"{evaluation}.log").read_text()  # it ran the told env
 
     # every recorded episode's instruction is its answer: the mug over the ball of its seed
