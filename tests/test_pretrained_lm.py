@@ -88,6 +88,21 @@ def test_the_cognitive_token_is_the_pretrained_lms_state_at_eos(smollm2):
     assert not torch.allclose(c[0], c[1], atol=1e-3)
 
 
+def evaluate_one_episode(policy_path, output_dir) -> dict:
+    """lerobot-eval of ``policy_path`` on one ShellGame episode of the memory suite: its eval_info.json."""
+    run(
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={policy_path}",
+        "--policy.device=cpu",
+        "--env.type=memory_suite",
+        "--env.task=ShellGame",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={output_dir}",
+    )
+    return json.loads((output_dir / "eval_info.json").read_text())
+
+
 @pytest.mark.slow
 def test_lerobot_trains_and_evaluates_with_the_pretrained_lm(smollm2, tmp_path):
     from lerobot_policy_memoryvla.envs import MemorySuiteEnv, record
@@ -107,18 +122,7 @@ def test_lerobot_trains_and_evaluates_with_the_pretrained_lm(smollm2, tmp_path):
     saved = checkpoint(tmp_path / "train")
     config = json.loads((saved / "config.json").read_text())
     assert config["llm_config"]["hidden_size"] == 576  # the checkpoint rebuilds without the folder
-    run(
-        str(BIN / "lerobot-eval"),
-        f"--policy.path={saved}",
-        "--policy.device=cpu",
-        "--env.type=memory_suite",
-        "--env.task=ShellGame",
-        "--eval.n_episodes=1",
-        "--eval.batch_size=1",
-        f"--output_dir={tmp_path / 'eval'}",
-    )
-    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1
+    assert evaluate_one_episode(saved, tmp_path / "eval")["overall"]["n_episodes"] == 1
     # LoRA on the checkpoint through lerobot-train --peft, the policy's default targets, then lerobot-eval of
     # the adapter
     tuned = run(
@@ -146,15 +150,4 @@ def test_lerobot_trains_and_evaluates_with_the_pretrained_lm(smollm2, tmp_path):
     adapter_config = json.loads((adapter / "adapter_config.json").read_text())
     assert adapter_config["target_modules"] == PEFT_TARGET_MODULES  # the policy's defaults
     assert adapter_config["modules_to_save"] == list(PEFT_FULLY_TRAINED)
-    run(
-        str(BIN / "lerobot-eval"),
-        f"--policy.path={adapter}",
-        "--policy.device=cpu",
-        "--env.type=memory_suite",
-        "--env.task=ShellGame",
-        "--eval.n_episodes=1",
-        "--eval.batch_size=1",
-        f"--output_dir={tmp_path / 'eval_lora'}",
-    )
-    info = json.loads((tmp_path / "eval_lora" / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1
+    assert evaluate_one_episode(adapter, tmp_path / "eval_lora")["overall"]["n_episodes"] == 1
