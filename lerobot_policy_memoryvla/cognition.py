@@ -40,7 +40,33 @@ def build_featurizer(name: str, kwargs: dict[str, Any], weights: str | None) -> 
     return model
 
 
-class DinoSigLIPBackbone(nn.Module):
+class VisionBackbone(nn.Module):
+    """Frames [B, 3, H, W] in [0, 1] -> patch tokens [B, N, C] on a ``grid_size`` grid. A subclass names its
+    timm ``featurizers`` (parameter counts, gradient checkpointing, FSDP units) and feeds each one the frame
+    at its input size, normalised as its weights expect."""
+
+    featurizers: dict[str, nn.Module]
+    grid_size: tuple[int, int]
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid_size[0] * self.grid_size[1]
+
+    def _register_normalisation(self, name: str, model: nn.Module) -> None:
+        data = resolve_data_config({}, model=model)  # the weights' own normalisation
+        for stat in ("mean", "std"):
+            self.register_buffer(
+                f"{name}_{stat}", torch.tensor(data[stat]).view(1, 3, 1, 1), persistent=False
+            )
+
+    def _normalised(self, images: Tensor, name: str, size: list[int]) -> Tensor:
+        """images [B, 3, H, W] resized to ``size`` (where they differ) and normalised for ``name``."""
+        if list(images.shape[-2:]) != size:
+            images = TF.resize(images, size, interpolation=InterpolationMode.BICUBIC, antialias=True)
+        return (images - getattr(self, f"{name}_mean")) / getattr(self, f"{name}_std")  # [B, 3, *size]
+
+
+class DinoSigLIPBackbone(VisionBackbone):
     """Runs both featurizers on one image and concatenates their patch tokens (DINO first)."""
 
     def __init__(self, dino: nn.Module, siglip: nn.Module):
@@ -51,14 +77,8 @@ class DinoSigLIPBackbone(nn.Module):
                 f"DINO and SigLIP must give the same patch grid, got {dino.patch_embed.grid_size} and "
                 f"{siglip.patch_embed.grid_size}; choose their img_size/patch_size accordingly."
             )
-        for prefix, model in (("dino", dino), ("siglip", siglip)):
-            data = resolve_data_config({}, model=model)  # each backbone's own normalisation
-            self.register_buffer(
-                f"{prefix}_mean", torch.tensor(data["mean"]).view(1, 3, 1, 1), persistent=False
-            )
-            self.register_buffer(
-                f"{prefix}_std", torch.tensor(data["std"]).view(1, 3, 1, 1), persistent=False
-            )
+        for name, model in self.featurizers.items():
+            self._register_normalisation(name, model)  # each backbone's own
 
     @property
     def featurizers(self) -> dict[str, nn.Module]:
@@ -69,19 +89,12 @@ class DinoSigLIPBackbone(nn.Module):
         return tuple(self.dino_featurizer.patch_embed.grid_size)
 
     @property
-    def num_patches(self) -> int:
-        return self.grid_size[0] * self.grid_size[1]
-
-    @property
     def embed_dim(self) -> int:
         return self.dino_featurizer.embed_dim + self.siglip_featurizer.embed_dim
 
-    @staticmethod
-    def _patch_tokens(model: nn.Module, images: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-        size = list(model.patch_embed.img_size)
-        if list(images.shape[-2:]) != size:
-            images = TF.resize(images, size, interpolation=InterpolationMode.BICUBIC, antialias=True)
-        x = (images - mean) / std  # [B, 3, H, W]
+    def _patch_tokens(self, name: str, images: Tensor) -> Tensor:
+        model = self.featurizers[name]
+        x = self._normalised(images, name, list(model.patch_embed.img_size))  # [B, 3, H, W]
         (tokens,) = model.forward_intermediates(
             x, indices=[len(model.blocks) - 1], norm=False, output_fmt="NLC", intermediates_only=True
         )
@@ -89,8 +102,7 @@ class DinoSigLIPBackbone(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         # images: [B, 3, H, W] in [0, 1]
-        dino = self._patch_tokens(self.dino_featurizer, images, self.dino_mean, self.dino_std)
-        siglip = self._patch_tokens(self.siglip_featurizer, images, self.siglip_mean, self.siglip_std)
+        dino, siglip = self._patch_tokens("dino", images), self._patch_tokens("siglip", images)
         return torch.cat([dino, siglip], dim=-1)  # [B, N, D_dino + D_siglip]
 
 
@@ -148,7 +160,7 @@ def load_cnn_weights(model: nn.Module, weights: str) -> None:
     model.load_state_dict(state)  # strict: every key of the file and of the model matched
 
 
-class CNNBackbone(nn.Module):
+class CNNBackbone(VisionBackbone):
     """One timm CNN's feature map at ``stride`` as the patch grid: [B, (H/s)(W/s), C]. Its batch norms are
     frozen (running statistics, as detection backbones keep them): batches of one episode's frames are not
     the statistics the weights were trained with. Not the paper's backbone."""
@@ -170,9 +182,7 @@ class CNNBackbone(nn.Module):
         self.featurizer = freeze_batch_norm_2d(model)
         self.stride, self.image_size = stride, image_size
         self._embed_dim = model.feature_info[self.stage]["num_chs"]
-        data = resolve_data_config({}, model=model)  # the weights' own normalisation
-        self.register_buffer("mean", torch.tensor(data["mean"]).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(data["std"]).view(1, 3, 1, 1), persistent=False)
+        self._register_normalisation("cnn", model)
 
     @property
     def featurizers(self) -> dict[str, nn.Module]:
@@ -183,21 +193,14 @@ class CNNBackbone(nn.Module):
         return (self.image_size // self.stride,) * 2
 
     @property
-    def num_patches(self) -> int:
-        return self.grid_size[0] * self.grid_size[1]
-
-    @property
     def embed_dim(self) -> int:
         return self._embed_dim
 
     def forward(self, images: Tensor) -> Tensor:
         # images: [B, 3, H, W] in [0, 1]
-        if list(images.shape[-2:]) != [self.image_size] * 2:
-            images = TF.resize(
-                images, [self.image_size] * 2, interpolation=InterpolationMode.BICUBIC, antialias=True
-            )
+        x = self._normalised(images, "cnn", [self.image_size] * 2)  # [B, 3, H, W]
         (features,) = self.featurizer.forward_intermediates(
-            (images - self.mean) / self.std, indices=[self.stage], intermediates_only=True
+            x, indices=[self.stage], intermediates_only=True
         )  # [B, C, H/s, W/s]
         return rearrange(features, "b c h w -> b (h w) c")  # [B, N, C]
 
@@ -236,7 +239,7 @@ class VisionLanguageCognition(nn.Module):
 
     def __init__(
         self,
-        vision_backbone: DinoSigLIPBackbone | CNNBackbone,
+        vision_backbone: VisionBackbone,
         llm: nn.Module,
         perceptual_dim: int,
         squeeze_dim: int,
