@@ -117,6 +117,7 @@ def test_the_protocol_rows_pair_memory_and_no_memory_on_the_same_episodes():
             "far seeds": {
                 "success": 100 * sum(far) / len(far),
                 "per_episode": {str(900 + i): s for i, s in enumerate(far)},
+                "no head start seeds": ["900"],
             },
         }
 
@@ -144,9 +145,10 @@ def test_the_protocol_rows_pair_memory_and_no_memory_on_the_same_episodes():
     assert comparison["paired_episodes"] == 6 and comparison["memory_only"] == 3
     assert comparison["no_memory_only"] == 0 and comparison["gap_points"] == 50.0
     assert comparison["mcnemar_p"] == pytest.approx(0.25)  # 2 * 0.5 ** 3
+    # the no-head-start episodes of both seed sets: 100 and 900 succeed with memory alone, 101 with neither
     assert (
-        comparison["no_head_start"]["paired_episodes"] == 2
-        and comparison["no_head_start"]["memory_only"] == 1
+        comparison["no_head_start"]["paired_episodes"] == 3
+        and comparison["no_head_start"]["memory_only"] == 2
     )
     assert mcnemar({"1": True}, {"1": True})["mcnemar_p"] == 1.0  # no discordant pair
 

@@ -231,9 +231,14 @@ def seed_of(name: str) -> int:
     return int(name.split(SEED_ROW)[1]) if SEED_ROW in name else SETTINGS.seed
 
 
-def paired_episodes(row: dict) -> dict[str, bool]:
-    """Seed -> success of every episode of a variant's row: the benchmark's seeds and the far seeds'."""
-    return {**row.get("per_episode", {}), **row.get("far seeds", {}).get("per_episode", {})}
+def paired_episodes(row: dict, no_head_start_only: bool = False) -> dict[str, bool]:
+    """Seed -> success of every episode of a variant's row (or of its no-head-start episodes only): the
+    benchmark's seeds and the far seeds'."""
+    paired = {}
+    for evaluation in (row, row.get("far seeds", {})):
+        kept = set(evaluation.get("no head start seeds", [])) if no_head_start_only else None
+        paired |= {s: v for s, v in evaluation.get("per_episode", {}).items() if kept is None or s in kept}
+    return paired
 
 
 def mcnemar(memory: dict[str, bool], none: dict[str, bool]) -> dict:
@@ -289,15 +294,18 @@ def protocol_rows(tasks: dict) -> dict:
         for seed in sorted({seed_of(name) for name in variants_of(row)}):
             memory, none = (row.get(variant_name(v, seed)) for v in VARIANTS)
             if memory and none and "per_episode" in memory and "per_episode" in none:
-                test = mcnemar(paired_episodes(memory), paired_episodes(none))
-                subset = set(memory.get("no head start seeds", [])) & set(none.get("no head start seeds", []))
-                test["no_head_start"] = mcnemar(
-                    *({s: v for s, v in r["per_episode"].items() if s in subset} for r in (memory, none))
-                )
                 comparisons.append(
-                    {"task": task, "settings": settings or "base camera", "training_seed": seed}
+                    {
+                        "task": task,
+                        "settings": settings or "base camera",
+                        "training_seed": seed,
+                        **mcnemar(paired_episodes(memory), paired_episodes(none)),
+                        "no_head_start": mcnemar(
+                            paired_episodes(memory, no_head_start_only=True),
+                            paired_episodes(none, no_head_start_only=True),
+                        ),
+                    }
                 )
-                comparisons[-1].update(test)
     return {"rows": rows, "comparisons": comparisons}
 
 
