@@ -32,6 +32,9 @@ OFFLINE_ENV = {
     "SVT_LOG": "1",
     "TOKENIZERS_PARALLELISM": "false",
 }
+# lerobot-train's checkpoint cadence (the run's end when sooner): a checkpoint of the cpu preset with the CNN
+# is 16 MB, an hour of training on this CPU 1,600-3,000 steps.
+CHECKPOINT_EVERY = 500
 
 
 class Clock:
@@ -131,11 +134,12 @@ class TrainSettings:
         ]
 
     def length_arguments(self) -> list[str]:
-        """How long the run is, and its logging and checkpoint cadence: all a resumed run is given."""
+        """How long the run is, and its logging and checkpoint cadence: all a resumed run is given. A run cut
+        off (a session's end) resumes from at most CHECKPOINT_EVERY steps back."""
         return [
             f"--steps={self.steps}",
             f"--log_freq={max(1, self.steps // 10)}",
-            f"--save_freq={self.steps}",
+            f"--save_freq={min(self.steps, CHECKPOINT_EVERY)}",
         ]
 
 
@@ -185,6 +189,7 @@ def train(dataset: Path, output: Path, settings: TrainSettings, clock: Clock) ->
         )
     last = output / "checkpoints" / "last" / "pretrained_model"
     if done is None:
+        shutil.rmtree(output, ignore_errors=True)  # cut off writing its first checkpoint: nothing to keep
         start = [
             *settings.arguments(),
             f"--dataset.repo_id=local/{dataset.name}",

@@ -1,6 +1,7 @@
 """The memory experiments' skeleton (``benchmarks.study.Study``: record once, train once, one saved result
 per variant, a published table), run through two benchmarks at smoke size, one per env type."""
 
+import argparse
 import json
 import subprocess
 import sys
@@ -64,24 +65,34 @@ def test_the_far_seeds_are_a_second_evaluation_of_the_same_checkpoint(tmp_path, 
 
     calls = []
 
-    def fake_outcomes(checkpoint, env, output, episodes, seed, clock, threads):
+    def fake_outcomes(checkpoint, env, output, episodes, seed, clock, threads, eval_policy):
+        assert eval_policy == {"cfg_scale": "1.0"}  # both seed sets evaluated alike
         calls.append((output.name, episodes, seed))
         return {"episodes": episodes, "seed": seed}
 
     monkeypatch.setattr(benchmark_module, "evaluate_outcomes", fake_outcomes)
     env = benchmark_module.MikasaEnv(task="ShellGameTouch-VLA-v0")
-    row = benchmark_module.evaluate_seed_sets(tmp_path / "ckpt", env, tmp_path / "eval_x", (3, 2), None, 1)
+    row = benchmark_module.evaluate_seed_sets(
+        tmp_path / "ckpt", env, tmp_path / "eval_x", (3, 2), None, 1, {"cfg_scale": "1.0"}
+    )
     assert calls == [("eval_x", 3, 4242424242), ("eval_x_far", 2, 7_000_000)]
     assert row == {"episodes": 3, "seed": 4242424242, "far seeds": {"episodes": 2, "seed": 7_000_000}}
     calls.clear()
     assert "far seeds" not in benchmark_module.evaluate_seed_sets(
-        tmp_path, env, tmp_path / "e", (3, 0), None, 1
+        tmp_path, env, tmp_path / "e", (3, 0), None, 1, {"cfg_scale": "1.0"}
     )
     assert calls == [("e", 3, 4242424242)]
 
 
-def test_a_mikasa_row_is_named_by_its_camera_answer_and_vision_lr():
-    from benchmarks.mikasa.memory_vs_none import dataset_key, policy_overrides, row_key
+def test_a_mikasa_row_is_named_by_its_camera_answer_vision_lr_backbone_and_evaluation():
+    from benchmarks.mikasa.memory_vs_none import (
+        dataset_key,
+        no_head_start,
+        parse_eval_policy,
+        policy_overrides,
+        row_key,
+        training_key,
+    )
 
     assert row_key("T", "top") == "T"
     key = row_key("T", "wrist", 1e-4, told=True)
@@ -90,6 +101,16 @@ def test_a_mikasa_row_is_named_by_its_camera_answer_and_vision_lr():
     eyes = row_key("T", "wrist", cnn_stride=8)
     assert eyes == "T, wrist camera, EfficientNet-Lite0 ImageNet (not the paper's ViTs), stride 8"
     assert dataset_key(eyes) == "T, wrist camera"  # and for every backbone
+    evaluated = row_key(
+        "T", "wrist", cnn_stride=8, eval_policy=parse_eval_policy("n_action_steps=2, cfg_scale=1")
+    )
+    assert evaluated == f"{eyes}, evaluated with n_action_steps=2 cfg_scale=1"
+    assert training_key(evaluated) == eyes and dataset_key(evaluated) == "T, wrist camera"  # same checkpoints
+    assert training_key(eyes) == eyes and row_key("T", "top", eval_policy={}) == "T"
+    with pytest.raises(argparse.ArgumentTypeError, match=r"field=value pairs, got \['cfg_scale'\]"):
+        parse_eval_policy("cfg_scale")
+    lines = [{"acts_from": 1}, {"acts_from": 3}, {"acts_from": None}]  # None: a task without targets
+    assert no_head_start(lines, 4) == [] and no_head_start(lines, 2) == [{"acts_from": 3}]
     assert policy_overrides("wrist", 0.0, 8) == {
         "image_key": "observation.images.wrist",
         "freeze_vision_backbones": "true",  # lr 0: frozen
@@ -130,14 +151,18 @@ def test_the_protocol_rows_pair_memory_and_no_memory_on_the_same_episodes():
             "no memory": none,
             "memory, training seed 7": memory,
         },
-        "ShellGameTouch-VLA-v0, wrist camera, told the answer": {"memory": {**memory, "success": 80.0}},
+        "ShellGameTouch-VLA-v0, wrist camera, told the answer": {
+            "no memory": {**none, "success": 80.0},
+            "memory": {**memory, "success": 90.0},  # not the bound: that is the memoryless policy told
+        },
     }
     result = protocol_rows(tasks)
     rows = {(r["variant"], r["training_seed"]): r for r in result["rows"]}
     assert set(rows) == {("memory", 1000), ("no memory", 1000), ("memory", 7)}  # the told row is a bound
     first = rows[("memory", 1000)]
     assert first["settings"] == "wrist camera" and first["successes"] == 3 and first["success_rate"] == 75.0
-    assert first["told_bound"] == 80.0 and rows[("no memory", 1000)]["told_bound"] is None
+    assert first["told_bound"] == rows[("no memory", 1000)]["told_bound"] == 80.0
+    assert rows[("memory", 7)]["told_bound"] is None  # not told from that seed
     assert first["right_first_share"] == pytest.approx(100 * 60 / 80)  # of the 80% that reach a target
     assert first["far_seeds_success_rate"] == 100.0 and first["no_head_start_success_rate"] == 50.0
     (comparison,) = result["comparisons"]  # seed 7 has no no-memory partner
@@ -153,6 +178,13 @@ def test_the_protocol_rows_pair_memory_and_no_memory_on_the_same_episodes():
     assert mcnemar({"1": True}, {"1": True})["mcnemar_p"] == 1.0  # no discordant pair
 
 
+def test_a_long_run_checkpoints_every_500_steps_so_that_a_cut_off_run_resumes():
+    from benchmarks.study import TrainSettings
+
+    assert "--save_freq=500" in TrainSettings(steps=3000).length_arguments()
+    assert "--save_freq=2" in TrainSettings(steps=2).length_arguments()  # its end, when sooner
+
+
 @pytest.mark.slow
 def test_a_checkpoint_with_fewer_steps_is_resumed_to_the_steps_asked_and_one_with_more_refused(tmp_path):
     from benchmarks.study import TrainSettings, trained_steps
@@ -161,8 +193,10 @@ def test_a_checkpoint_with_fewer_steps_is_resumed_to_the_steps_asked_and_one_wit
     study = Study(tmp_path / "work", tmp_path / "results", "x")
     dataset = study.dataset(MemorySuiteEnv(task="ShellGame"), 2, name="data")
     settings = TrainSettings(steps=2, batch_size=2)
-    first = study.checkpoint(dataset, "run", settings)
-    run_dir = first.parents[2]
+    run_dir = tmp_path / "work" / "train_run"
+    (run_dir / "checkpoints" / "000002").mkdir(parents=True)  # cut off writing its first checkpoint
+    first = study.checkpoint(dataset, "run", settings)  # is trained afresh
+    assert first.parents[2] == run_dir
     assert trained_steps(run_dir) == 2
     weights = (first / "model.safetensors").read_bytes()
     assert study.checkpoint(dataset, "run", settings) == first  # the same steps: reused as it is
@@ -275,3 +309,17 @@ def test_the_mikasa_benchmark_records_trains_and_lerobot_evals_a_memory_policy_t
     assert row_line.startswith(f"| {key} | memory |")
     assert f"| {expert['success']:.1f}% |" in row_line and "88.0%, 33.0%" in row_line  # the dataset's expert
     assert (results_dir / "memory_vs_none.png").stat().st_size > 0
+
+    # an evaluation-only setting: a row of its own from the same checkpoint, lerobot-eval given the override
+    weights = run / "checkpoints" / "last" / "pretrained_model" / "model.safetensors"
+    trained = weights.stat().st_mtime_ns
+    benchmark(
+        "mikasa.memory_vs_none", *args, "--eval-policy", "n_action_steps=2",
+        "--output", str(work), "--results", str(results_dir),
+    )  # fmt: skip
+    assert weights.stat().st_mtime_ns == trained  # not trained again
+    results = json.loads((results_dir / "memory_vs_none.json").read_text())
+    evaluated = results[f"{key}, evaluated with n_action_steps=2"]["memory"]
+    assert evaluated["episodes"] == 1 and evaluated["train_steps"] == 2
+    log = Path(f"{evaluation}_evaluated_with_n_action_steps_2.log").read_text()
+    assert "'n_action_steps': 2" in log and "'n_action_steps': 4" not in log

@@ -20,17 +20,19 @@ their own lr (``--policy.optimizer_lr_vision``). Each setting has rows of its ow
 
 The powered protocol (``--training-seeds 1000,1001 --rows results/powered.json``): each variant trained
 from every seed; ``--rows`` writes one row per (task, settings, variant, training seed) with the right mug
-first among the episodes that reach one, the told bound of the same settings where those rows exist, and
-per (settings, training seed) a McNemar test of memory against no memory paired on the same episodes (the
-benchmark's and the far seeds').
+first among the episodes that reach one, the told bound B (the same settings and seed without memory, told
+the answer) where it was run, and per (settings, training seed) a McNemar test of memory against no memory
+paired on the same episodes (the benchmark's and the far seeds'). ``--eval-policy field=value,...``
+evaluates the same checkpoints with evaluation-only ``--policy`` overrides (cfg_scale, n_action_steps,
+action_ensemble, num_inference_steps), in rows of their own.
 
 Resumable: a dataset, checkpoint or evaluation already in ``--output`` is reused (a checkpoint trained for
 fewer than ``--steps`` is trained on to them), so two processes (``--variants memory`` and ``--variants "no
 memory"``, ``--threads 1``) can train side by side before a last run with both writes the table.
 
     python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--camera wrist]
-        [--vision-lr 1e-4] [--told] [--episodes 200] [--training-seeds 1000,1001] [--rows PATH]
-        [--output outputs/mikasa]
+        [--vision-lr 1e-4] [--cnn-stride 16] [--told] [--episodes 200] [--training-seeds 1000,1001]
+        [--rows PATH] [--eval-policy n_action_steps=2] [--output outputs/mikasa]
 
 Needs ``make mikasa``. Not part of CI at this size (tens of minutes of training per variant on a 2-core
 CPU); its end-to-end test runs it at smoke size.
@@ -38,6 +40,7 @@ CPU); its end-to-end test runs it at smoke size.
 
 from __future__ import annotations
 
+import argparse
 import json
 from collections import Counter
 from dataclasses import replace
@@ -47,7 +50,18 @@ from lerobot.utils.constants import OBS_IMAGES
 from scipy.stats import binomtest
 
 from benchmarks.harness import study_parser
-from benchmarks.study import Clock, Study, TrainSettings, bar_plot, evaluate, interval_cell, pooled, run_tag
+from benchmarks.study import (
+    Clock,
+    Study,
+    TrainSettings,
+    bar_plot,
+    evaluate,
+    interval_cell,
+    pooled,
+    run_tag,
+    slug,
+)
+from lerobot_policy_memoryvla import MemoryVLAConfig
 from lerobot_policy_memoryvla.envs import MikasaEnv
 from lerobot_policy_memoryvla.envs.mikasa.env_config import OUTCOMES
 
@@ -82,6 +96,7 @@ CNN_ROW = (
     ", EfficientNet-Lite0 ImageNet (not the paper's ViTs), stride "  # the row name's suffix of --cnn-stride
 )
 SEED_ROW = ", training seed "  # a variant's suffix when trained from another seed than SETTINGS.seed
+EVAL_ROW = ", evaluated with "  # the row name's suffix of --eval-policy (the same checkpoints)
 
 
 def variant_settings(
@@ -108,21 +123,44 @@ def family(task: str) -> str:
 
 
 def row_key(
-    task: str, camera: str, vision_lr: float | None = None, told: bool = False, cnn_stride: int | None = None
+    task: str,
+    camera: str,
+    vision_lr: float | None = None,
+    told: bool = False,
+    cnn_stride: int | None = None,
+    eval_policy: dict[str, str] | None = None,
 ) -> str:
-    """The table's row (and checkpoint) name of ``task`` seen through ``camera``, told the answer or not, its
-    vision backbones trained at ``vision_lr`` (None: the optimizer's lr), the pretrained CNN at
-    ``cnn_stride`` instead of the ViTs (None: the ViTs); without the last two also the dataset's name."""
+    """The table's row name of ``task`` seen through ``camera``, told the answer or not, its vision
+    backbones trained at ``vision_lr`` (None: the optimizer's lr), the pretrained CNN at ``cnn_stride``
+    instead of the ViTs (None: the ViTs), evaluated with the ``eval_policy`` overrides (None: as trained);
+    without the last one also the checkpoints' name, without the last three the dataset's."""
     key = task if camera == "top" else f"{task}, {camera} camera"
     key = f"{key}{TOLD_ROW}" if told else key
     key = key if vision_lr is None else f"{key}{VISION_LR_ROW}{vision_lr:g}"
-    return key if cnn_stride is None else f"{key}{CNN_ROW}{cnn_stride}"
+    key = key if cnn_stride is None else f"{key}{CNN_ROW}{cnn_stride}"
+    return (
+        key if not eval_policy else f"{key}{EVAL_ROW}{' '.join(f'{k}={v}' for k, v in eval_policy.items())}"
+    )
+
+
+def training_key(key: str) -> str:
+    """The checkpoints' name of the table's row ``key``: evaluation-only settings share them."""
+    return key.split(EVAL_ROW)[0]
 
 
 def dataset_key(key: str) -> str:
-    """The dataset (and expert) name of the table's row ``key``: one recording serves every vision lr and
-    backbone."""
-    return key.split(VISION_LR_ROW)[0].split(CNN_ROW)[0]
+    """The dataset (and expert) name of the table's row ``key``: one recording serves every vision lr,
+    backbone and evaluation setting."""
+    return training_key(key).split(VISION_LR_ROW)[0].split(CNN_ROW)[0]
+
+
+def parse_eval_policy(text: str) -> dict[str, str]:
+    """``--eval-policy``'s ``field=value,...`` as lerobot-eval --policy overrides."""
+    pairs = [item.strip() for item in text.split(",") if item.strip()]
+    malformed = [item for item in pairs if "=" not in item]
+    if malformed:
+        raise argparse.ArgumentTypeError(f"--eval-policy wants field=value pairs, got {malformed}")
+    return dict(item.split("=", 1) for item in pairs)
 
 
 def chance(task: str) -> float | None:
@@ -185,13 +223,20 @@ def main() -> None:
     parser.add_argument(
         "--rows", type=Path, default=None, help="also write the protocol's rows and paired tests (JSON)"
     )
+    parser.add_argument(
+        "--eval-policy",
+        type=parse_eval_policy,
+        default={},
+        help="evaluation-only --policy overrides of the trained checkpoints, e.g. "
+        "n_action_steps=2,cfg_scale=1.0 (rows of their own)",
+    )
     parser.add_argument("--name", default="memory_vs_none", help="results/<name>.{json,md,png}")
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
     row_overrides = policy_overrides(args.camera, args.vision_lr, args.cnn_stride)
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         env = MikasaEnv(task=task, wrist_camera=args.camera == "wrist", told_answer=args.told)
-        key = row_key(task, args.camera, args.vision_lr, args.told, args.cnn_stride)
+        key = row_key(task, args.camera, args.vision_lr, args.told, args.cnn_stride, args.eval_policy)
         # whole episodes: they hold still at the target after the first success, as the benchmark runs them
         recorder = replace(env, end_on_success=False)
         dataset = study.dataset(recorder, args.episodes, RECORD_SEED, dataset_key(key), args.action_noise)
@@ -201,10 +246,13 @@ def main() -> None:
             name = variant_name(name, seed)
 
             def run(env=env, key=key, name=name, settings=settings, dataset=dataset) -> dict:
-                checkpoint = study.checkpoint(dataset, f"{key} {name}", settings)
+                checkpoint = study.checkpoint(dataset, f"{training_key(key)} {name}", settings)
                 episodes = (args.eval_episodes, args.far_seed_episodes)
-                output = args.output / f"eval_{run_tag(checkpoint)}"
-                row = evaluate_seed_sets(checkpoint, env, output, episodes, study.clock, args.threads)
+                evaluated_with = slug(key.removeprefix(training_key(key)))
+                output = args.output / f"eval_{run_tag(checkpoint)}{evaluated_with and '_' + evaluated_with}"
+                row = evaluate_seed_sets(
+                    checkpoint, env, output, episodes, study.clock, args.threads, args.eval_policy
+                )
                 row["train_steps"] = settings.steps  # Study.checkpoint trains or resumes to exactly these
                 return row
 
@@ -281,7 +329,8 @@ def protocol_rows(tasks: dict) -> dict:
                     "success_rate": r["success"],
                     "interval": r["interval"],
                     "far_seeds_success_rate": r.get("far seeds", {}).get("success"),
-                    "told_bound": told.get(name, {}).get("success"),
+                    # B: the memoryless policy of the same settings and seed, told the answer in words
+                    "told_bound": told.get(variant_name("no memory", seed), {}).get("success"),
                     "right_first_share": (  # among the episodes that reach a target; none: no targets
                         100 * (o["success"] + o["right target not held"]) / reached
                         if reached and chance(task) is not None
@@ -322,13 +371,15 @@ def evaluate_seed_sets(
     episodes: tuple[int, int],
     clock: Clock,
     threads: int | None,
+    eval_policy: dict[str, str],
 ) -> dict:
     """``evaluate_outcomes`` on ``episodes[0]`` episodes from the benchmark's seed into ``output`` and, unless
     ``episodes[1]`` is 0, on that many from the far seeds into ``<output>_far`` (the row's "far seeds")."""
-    row = evaluate_outcomes(checkpoint, env, output, episodes[0], EVAL_SEED, clock, threads)
+    args = (clock, threads, eval_policy)
+    row = evaluate_outcomes(checkpoint, env, output, episodes[0], EVAL_SEED, *args)
     if episodes[1]:
         far = output.with_name(f"{output.name}_far")
-        row["far seeds"] = evaluate_outcomes(checkpoint, env, far, episodes[1], FAR_SEED, clock, threads)
+        row["far seeds"] = evaluate_outcomes(checkpoint, env, far, episodes[1], FAR_SEED, *args)
     return row
 
 
@@ -340,9 +391,11 @@ def evaluate_outcomes(
     seed: int,
     clock: Clock,
     threads: int | None,
+    eval_policy: dict[str, str],
 ) -> dict:
-    """lerobot-eval of ``checkpoint`` in ``env`` on ``episodes`` episodes from ``seed`` (reused when already
-    there): success with its interval, the outcome shares and the success by cue length."""
+    """lerobot-eval of ``checkpoint`` in ``env`` on ``episodes`` episodes from ``seed`` with the
+    ``eval_policy`` overrides (reused when already there): success with its interval, the outcome shares
+    and the success by cue length."""
     outcome_log = output.parent / f"{output.name}_outcomes.jsonl"
     if not (output / "eval_info.json").exists():
         clock.log(
@@ -356,29 +409,35 @@ def evaluate_outcomes(
             clock,
             episodes,
             seed=seed,
+            policy_overrides=eval_policy,
             threads=threads,
         )
     overall = json.loads((output / "eval_info.json").read_text())["overall"]
     lines = [json.loads(line) for line in outcome_log.read_text().splitlines()]
     outcomes = Counter(line["outcome"] for line in lines)
+    # frames each call executes, as evaluated: every frame with the ensemble, else n_action_steps
+    call_stride = MemoryVLAConfig.from_pretrained(
+        checkpoint, cli_overrides=[f"--{k}={v}" for k, v in eval_policy.items()]
+    ).call_stride
     return {
         **pooled([overall]),
         "seed": seed,
         "outcomes": {key: 100 * outcomes[key] / overall["n_episodes"] for key in [*OUTCOMES, "failure"]},
-        "by cue length": by_cue_length(lines),
+        "by cue length": by_cue_length(lines, call_stride),
         "per_episode": {str(line["seed"]): bool(line["success"]) for line in lines},  # for paired tests
-        "no head start seeds": sorted(str(line["seed"]) for line in no_head_start(lines)),
+        "no head start seeds": sorted(str(line["seed"]) for line in no_head_start(lines, call_stride)),
     }
 
 
-def by_cue_length(lines: list[dict]) -> dict:
+def by_cue_length(lines: list[dict], call_stride: int) -> dict:
     """Success split by whether the first model call (at step 0, where the cue is in view) already acts:
-    its ``n_action_steps`` actions reach past the cue when actions act from an earlier step, so a policy
-    without memory can start towards the target it sees. Empty for a task without targets to touch."""
+    the ``call_stride`` actions it executes reach past the cue when actions act from an earlier step, so a
+    policy without memory can start towards the target it sees. Empty for a task without targets to
+    touch."""
     touch = [line for line in lines if line.get("acts_from") is not None]
     groups = {
-        "first call acts": [line for line in touch if line["acts_from"] < SETTINGS.n_action_steps],
-        "first call all no-op": no_head_start(lines),
+        "first call acts": [line for line in touch if line["acts_from"] < call_stride],
+        "first call all no-op": no_head_start(lines, call_stride),
     }
     return {
         name: {"episodes": len(group), "success": 100 * sum(line["success"] for line in group) / len(group)}
@@ -387,12 +446,11 @@ def by_cue_length(lines: list[dict]) -> dict:
     }
 
 
-def no_head_start(lines: list[dict]) -> list[dict]:
-    """The episodes whose cue outlasts the first model call's actions (a property of the episode's seed)."""
+def no_head_start(lines: list[dict], call_stride: int) -> list[dict]:
+    """The episodes whose cue outlasts the first model call's ``call_stride`` executed actions (a property
+    of the episode's seed and of how the evaluation executes chunks)."""
     return [
-        line
-        for line in lines
-        if (line.get("acts_from") is not None) and line["acts_from"] >= SETTINGS.n_action_steps
+        line for line in lines if (line.get("acts_from") is not None) and line["acts_from"] >= call_stride
     ]
 
 
