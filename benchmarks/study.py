@@ -33,7 +33,7 @@ OFFLINE_ENV = {
     "TOKENIZERS_PARALLELISM": "false",
 }
 # lerobot-train's checkpoint cadence (the run's end when sooner): a checkpoint of the cpu preset with the CNN
-# is 16 MB, an hour of training on this CPU 1,600-3,000 steps.
+# is 16 MB; an hour of training on this CPU is 1,400-2,700 steps (Mikasa, one thread, memory / no memory).
 CHECKPOINT_EVERY = 500
 
 
