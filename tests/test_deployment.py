@@ -382,11 +382,11 @@ def test_lerobot_rollout_with_real_time_chunking_drives_the_arm_episode_by_episo
         "--device=cpu",
     )
     lines = [json.loads(line) for line in log.read_text().splitlines()]
-    # each episode is one scene, from the next seed, played to its end: the policy was reset between them
-    assert [(line["seed"], line["finished"], line["steps"]) for line in lines] == [
-        (100000, True, 40),
-        (100001, True, 40),
-    ]
+    # each episode is one scene, from the next seed, played to its end (a touch or the 40-step limit): the
+    # policy was reset between them. RTC's actions depend on the measured inference delay, so on a busy
+    # machine a scene can end on a touch a step earlier than the time limit; the sync test pins 40.
+    assert [(line["seed"], line["finished"]) for line in lines] == [(100000, True), (100001, True)]
+    assert all(0 < line["steps"] <= 40 for line in lines), lines
     recorded = LeRobotDataset("local/rollout_shellgame", root=tmp_path / "rollout")
     assert recorded.meta.total_episodes == 2
     assert {"observation.images.front", "observation.state", "action"} <= set(recorded.meta.features)
