@@ -15,6 +15,7 @@ from typing import Any
 
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.policies.rtc import RTCConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGE
 from transformers import AutoConfig
@@ -36,6 +37,7 @@ AUGMENT_SCOPES = ("window", "frame")
 ACTION_PADDINGS = ("mask", "neutral")
 TIMESTEP_SPACINGS = ("trailing", "leading")
 DTYPES = ("float32", "bfloat16", "float16")
+SCHEDULERS = ("constant", "cosine")
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -303,6 +305,12 @@ class MemoryVLAConfig(PreTrainedConfig):
     optimizer_lr_vision: float | None = None
     # [LeRobot] the LLM's learning rate (None = `optimizer_lr`).
     optimizer_lr_llm: float | None = None
+    # [ours] the lr schedule of lerobot-train's preset: "constant" ([paper], [authors]) or "cosine": a
+    # linear warm-up from 0 over `scheduler_warmup_steps`, then a cosine decay to 0 at the run's last step
+    # (`--steps`; LeRobot's `cosine_annealing_with_warmup`), every parameter group scaled alike.
+    scheduler: str = "constant"
+    # [ours] the warm-up steps of the "cosine" schedule.
+    scheduler_warmup_steps: int = 100
     # [authors] the autocast dtype lerobot-train hands to Accelerate ("bfloat16" for GPUs). Preset.
     dtype: str | None = None
 
@@ -318,6 +326,7 @@ class MemoryVLAConfig(PreTrainedConfig):
         _check_choice("memory_consolidation", self.memory_consolidation, CONSOLIDATION_TYPES)
         _check_choice("memory_write", self.memory_write, MEMORY_WRITE_TYPES)
         _check_choice("loss_frames", self.loss_frames, LOSS_FRAMES)
+        _check_choice("scheduler", self.scheduler, SCHEDULERS)
         _check_choice("loss_weighting", self.loss_weighting, LOSS_WEIGHTINGS)
         _check_choice("augment_scope", self.augment_scope, AUGMENT_SCOPES)
         _check_choice("action_padding", self.action_padding, ACTION_PADDINGS)
@@ -364,6 +373,8 @@ class MemoryVLAConfig(PreTrainedConfig):
                 f"`cnn_weights` ({self.cnn_weights!r}) is set but `cnn_backbone` is None: name the CNN, e.g. "
                 "--policy.cnn_backbone=tf_efficientnet_lite0."
             )
+        if self.scheduler_warmup_steps < 0:
+            raise ValueError(f"`scheduler_warmup_steps` must be >= 0, got {self.scheduler_warmup_steps}.")
         if self.reset_every_calls is not None and self.reset_every_calls < 1:
             raise ValueError(f"`reset_every_calls` must be >= 1 or None, got {self.reset_every_calls}.")
         if self.n_action_steps > self.chunk_size:
@@ -499,8 +510,10 @@ class MemoryVLAConfig(PreTrainedConfig):
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
-    def get_scheduler_preset(self) -> None:
-        return None  # the paper trains with a constant learning rate
+    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig | None:
+        if self.scheduler == "constant":
+            return None  # the paper trains with a constant learning rate
+        return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
 
     def validate_features(self) -> None:
         if self.image_key is not None and self.image_key not in self.image_features:

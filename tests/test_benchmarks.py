@@ -88,7 +88,7 @@ def test_a_mikasa_row_is_named_by_its_camera_answer_vision_lr_backbone_and_evalu
     from benchmarks.mikasa.memory_vs_none import (
         dataset_key,
         no_head_start,
-        parse_eval_policy,
+        parse_policy_overrides,
         policy_overrides,
         row_key,
         training_key,
@@ -102,13 +102,24 @@ def test_a_mikasa_row_is_named_by_its_camera_answer_vision_lr_backbone_and_evalu
     assert eyes == "T, wrist camera, EfficientNet-Lite0 ImageNet (not the paper's ViTs), stride 8"
     assert dataset_key(eyes) == "T, wrist camera"  # and for every backbone
     evaluated = row_key(
-        "T", "wrist", cnn_stride=8, eval_policy=parse_eval_policy("n_action_steps=2, cfg_scale=1")
+        "T", "wrist", cnn_stride=8, eval_policy=parse_policy_overrides("n_action_steps=2, cfg_scale=1")
     )
     assert evaluated == f"{eyes}, evaluated with n_action_steps=2 cfg_scale=1"
     assert training_key(evaluated) == eyes and dataset_key(evaluated) == "T, wrist camera"  # same checkpoints
     assert training_key(eyes) == eyes and row_key("T", "top", eval_policy={}) == "T"
+    lever = row_key("T", "wrist", 0.0, cnn_stride=16, train_policy=parse_policy_overrides("scheduler=cosine"))
+    assert (
+        lever
+        == "T, wrist camera, vision lr 0, EfficientNet-Lite0 ImageNet (not the paper's ViTs), stride 16, trained with scheduler=cosine"
+    )
+    assert training_key(lever) == lever and dataset_key(lever) == "T, wrist camera"  # its own checkpoints
+    both = row_key("T", "top", train_policy={"scheduler": "cosine"}, eval_policy={"cfg_scale": "1"})
+    assert both == "T, trained with scheduler=cosine, evaluated with cfg_scale=1"
+    assert training_key(both) == "T, trained with scheduler=cosine" and dataset_key(both) == "T"
     with pytest.raises(argparse.ArgumentTypeError, match=r"field=value pairs, got \['cfg_scale'\]"):
-        parse_eval_policy("cfg_scale")
+        parse_policy_overrides("cfg_scale")
+    with pytest.raises(argparse.ArgumentTypeError, match=r"\['cfg_scael'\] are not MemoryVLAConfig fields"):
+        parse_policy_overrides("cfg_scael=1")
     lines = [{"acts_from": 1}, {"acts_from": 3}, {"acts_from": None}]  # None: a task without targets
     assert no_head_start(lines, 4) == [] and no_head_start(lines, 2) == [{"acts_from": 3}]
     assert policy_overrides("wrist", 0.0, 8) == {

@@ -41,7 +41,18 @@ def test_lerobot_train_saves_and_resumes(tmp_path, schema):
     write_dataset(tmp_path / "data", schema, episodes=2, length=10)
     out = tmp_path / "train"
     common = [f"--dataset.repo_id=local/{schema}", f"--dataset.root={tmp_path / 'data'}"]
-    run(str(BIN / "lerobot-train"), *TINY_TRAIN, *common, "--steps=3", "--save_freq=3", f"--output_dir={out}")
+    schedule = (
+        ["--policy.scheduler=cosine", "--policy.scheduler_warmup_steps=2"] if schema == "libero" else []
+    )
+    run(
+        str(BIN / "lerobot-train"),
+        *TINY_TRAIN,
+        *common,
+        *schedule,
+        "--steps=3",
+        "--save_freq=3",
+        f"--output_dir={out}",
+    )
     model_dir = checkpoint(out)
     files = {f.name for f in model_dir.iterdir()}
     assert {
@@ -63,6 +74,11 @@ def test_lerobot_train_saves_and_resumes(tmp_path, schema):
     )
     assert "Resuming" in result.stdout + result.stderr
     assert (out / "checkpoints" / "000005" / "pretrained_model" / "model.safetensors").exists()
+    # the policy's schedule is lerobot-train's, saved with the run and resumed where it stopped
+    train_config = json.loads((model_dir / "train_config.json").read_text())
+    assert train_config["scheduler"] == {"type": "cosine_annealing_with_warmup", "num_warmup_steps": 2}
+    state = out / "checkpoints" / "000005" / "training_state" / "scheduler_state.json"
+    assert json.loads(state.read_text())["last_epoch"] == 5
 
 
 @pytest.mark.slow

@@ -88,12 +88,32 @@ def test_saved_config_round_trips(tmp_path):
         ({"dit_num_heads": 3}, "dit_hidden_size"),
         ({"memory_num_heads": 3}, "memory_num_heads"),
         ({"memory_stride": 0}, "memory_stride"),
+        ({"scheduler": "linear"}, "scheduler"),
+        ({"scheduler_warmup_steps": -1}, "scheduler_warmup_steps"),
         ({"llm_config": {"hidden_size": 8}}, "model_type"),
     ],
 )
 def test_invalid_values_name_the_field(overrides, message):
     with pytest.raises(ValueError, match=message):
         MemoryVLAConfig(**{"preset": "tiny", "device": "cpu", **overrides})
+
+
+def test_the_cosine_schedule_warms_up_then_decays_every_group_to_zero_at_the_last_step():
+    import torch
+
+    config = MemoryVLAConfig(preset="tiny", device="cpu", scheduler="cosine", scheduler_warmup_steps=10)
+    groups = [{"params": [torch.nn.Parameter(torch.zeros(1))], "lr": lr} for lr in (1e-3, 1e-4)]
+    optimizer = torch.optim.AdamW(groups)
+    scheduler = config.get_scheduler_preset().build(optimizer, num_training_steps=110)
+    lrs = []
+    for _ in range(111):
+        lrs.append([group["lr"] for group in optimizer.param_groups])
+        optimizer.step()
+        scheduler.step()
+    assert lrs[0] == [0.0, 0.0] and lrs[5] == pytest.approx([5e-4, 5e-5])  # the linear warm-up
+    assert lrs[10] == pytest.approx([1e-3, 1e-4])  # the peak, each group at its own lr
+    assert lrs[60] == pytest.approx([5e-4, 5e-5])  # half-way down the cosine
+    assert lrs[110] == pytest.approx([0.0, 0.0], abs=1e-12)
 
 
 def test_feature_validation():

@@ -22,9 +22,11 @@ The powered protocol (``--training-seeds 1000,1001 --rows results/powered.json``
 from every seed; ``--rows`` writes one row per (task, settings, variant, training seed) with the right mug
 first among the episodes that reach one, the told bound B (the same settings and seed without memory, told
 the answer) where it was run, and per (settings, training seed) a McNemar test of memory against no memory
-paired on the same episodes (the benchmark's and the far seeds'). ``--eval-policy field=value,...``
-evaluates the same checkpoints with evaluation-only ``--policy`` overrides (cfg_scale, n_action_steps,
-action_ensemble, num_inference_steps), in rows of their own.
+paired on the same episodes (the benchmark's and the far seeds'). ``--train-policy field=value,...``
+trains both variants with more ``--policy`` overrides (a lever such as ``scheduler=cosine`` or
+``optimizer_lr_llm=1e-4``), ``--eval-policy field=value,...`` evaluates the same checkpoints with
+evaluation-only ones (cfg_scale, n_action_steps, action_ensemble, num_inference_steps); each in rows of their
+own.
 
 Resumable: a dataset, checkpoint or evaluation already in ``--output`` is reused (a checkpoint trained for
 fewer than ``--steps`` is trained on to them), so two processes (``--variants memory`` and ``--variants "no
@@ -32,7 +34,7 @@ memory"``, ``--threads 1``) can train side by side before a last run with both w
 
     python -m benchmarks.mikasa.memory_vs_none [--tasks ShellGameTouch-VLA-v0,...] [--steps N] [--camera wrist]
         [--vision-lr 1e-4] [--cnn-stride 16] [--told] [--episodes 200] [--training-seeds 1000,1001]
-        [--rows PATH] [--eval-policy n_action_steps=2] [--output outputs/mikasa]
+        [--rows PATH] [--train-policy scheduler=cosine] [--eval-policy n_action_steps=2] [--output outputs/mikasa]
 
 Needs ``make mikasa``. Not part of CI at this size (tens of minutes of training per variant on a 2-core
 CPU); its end-to-end test runs it at smoke size.
@@ -43,7 +45,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections import Counter
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 from lerobot.utils.constants import OBS_IMAGES
@@ -96,6 +98,7 @@ CNN_ROW = (
     ", EfficientNet-Lite0 ImageNet (not the paper's ViTs), stride "  # the row name's suffix of --cnn-stride
 )
 SEED_ROW = ", training seed "  # a variant's suffix when trained from another seed than SETTINGS.seed
+TRAIN_ROW = ", trained with "  # the row name's suffix of --train-policy (checkpoints of their own)
 EVAL_ROW = ", evaluated with "  # the row name's suffix of --eval-policy (the same checkpoints)
 
 
@@ -128,19 +131,21 @@ def row_key(
     vision_lr: float | None = None,
     told: bool = False,
     cnn_stride: int | None = None,
+    train_policy: dict[str, str] | None = None,
     eval_policy: dict[str, str] | None = None,
 ) -> str:
     """The table's row name of ``task`` seen through ``camera``, told the answer or not, its vision
     backbones trained at ``vision_lr`` (None: the optimizer's lr), the pretrained CNN at ``cnn_stride``
-    instead of the ViTs (None: the ViTs), evaluated with the ``eval_policy`` overrides (None: as trained);
-    without the last one also the checkpoints' name, without the last three the dataset's."""
+    instead of the ViTs (None: the ViTs), trained with the ``train_policy`` overrides and evaluated with the
+    ``eval_policy`` ones (None: neither); without the last one also the checkpoints' name, without the last
+    four the dataset's."""
     key = task if camera == "top" else f"{task}, {camera} camera"
     key = f"{key}{TOLD_ROW}" if told else key
     key = key if vision_lr is None else f"{key}{VISION_LR_ROW}{vision_lr:g}"
     key = key if cnn_stride is None else f"{key}{CNN_ROW}{cnn_stride}"
-    return (
-        key if not eval_policy else f"{key}{EVAL_ROW}{' '.join(f'{k}={v}' for k, v in eval_policy.items())}"
-    )
+    for suffix, overrides in ((TRAIN_ROW, train_policy), (EVAL_ROW, eval_policy)):
+        key = f"{key}{suffix}{' '.join(f'{k}={v}' for k, v in overrides.items())}" if overrides else key
+    return key
 
 
 def training_key(key: str) -> str:
@@ -150,17 +155,22 @@ def training_key(key: str) -> str:
 
 def dataset_key(key: str) -> str:
     """The dataset (and expert) name of the table's row ``key``: one recording serves every vision lr,
-    backbone and evaluation setting."""
-    return training_key(key).split(VISION_LR_ROW)[0].split(CNN_ROW)[0]
+    backbone, training and evaluation setting."""
+    return training_key(key).split(VISION_LR_ROW)[0].split(CNN_ROW)[0].split(TRAIN_ROW)[0]
 
 
-def parse_eval_policy(text: str) -> dict[str, str]:
-    """``--eval-policy``'s ``field=value,...`` as lerobot-eval --policy overrides."""
+def parse_policy_overrides(text: str) -> dict[str, str]:
+    """``--train-policy`` / ``--eval-policy``'s ``field=value,...`` as --policy overrides of MemoryVLAConfig
+    fields (checked here, before anything is recorded or trained)."""
     pairs = [item.strip() for item in text.split(",") if item.strip()]
     malformed = [item for item in pairs if "=" not in item]
     if malformed:
-        raise argparse.ArgumentTypeError(f"--eval-policy wants field=value pairs, got {malformed}")
-    return dict(item.split("=", 1) for item in pairs)
+        raise argparse.ArgumentTypeError(f"wants field=value pairs, got {malformed}")
+    overrides = dict(item.split("=", 1) for item in pairs)
+    unknown = sorted(set(overrides) - {f.name for f in fields(MemoryVLAConfig)})
+    if unknown:
+        raise argparse.ArgumentTypeError(f"{unknown} are not MemoryVLAConfig fields")
+    return overrides
 
 
 def chance(task: str) -> float | None:
@@ -224,8 +234,15 @@ def main() -> None:
         "--rows", type=Path, default=None, help="also write the protocol's rows and paired tests (JSON)"
     )
     parser.add_argument(
+        "--train-policy",
+        type=parse_policy_overrides,
+        default={},
+        help="lerobot-train --policy overrides of both variants, e.g. scheduler=cosine (checkpoints and rows "
+        "of their own)",
+    )
+    parser.add_argument(
         "--eval-policy",
-        type=parse_eval_policy,
+        type=parse_policy_overrides,
         default={},
         help="evaluation-only --policy overrides of the trained checkpoints, e.g. "
         "n_action_steps=2,cfg_scale=1.0 (rows of their own)",
@@ -233,10 +250,12 @@ def main() -> None:
     parser.add_argument("--name", default="memory_vs_none", help="results/<name>.{json,md,png}")
     args = parser.parse_args()
     study = Study(args.output, args.results, args.name)
-    row_overrides = policy_overrides(args.camera, args.vision_lr, args.cnn_stride)
+    row_overrides = policy_overrides(args.camera, args.vision_lr, args.cnn_stride) | args.train_policy
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         env = MikasaEnv(task=task, wrist_camera=args.camera == "wrist", told_answer=args.told)
-        key = row_key(task, args.camera, args.vision_lr, args.told, args.cnn_stride, args.eval_policy)
+        key = row_key(
+            task, args.camera, args.vision_lr, args.told, args.cnn_stride, args.train_policy, args.eval_policy
+        )
         # whole episodes: they hold still at the target after the first success, as the benchmark runs them
         recorder = replace(env, end_on_success=False)
         dataset = study.dataset(recorder, args.episodes, RECORD_SEED, dataset_key(key), args.action_noise)
