@@ -305,10 +305,11 @@ class Study:
         seed: int = 0,
         name: str | None = None,
         action_noise: float = 0.0,
+        use_videos: bool = True,
     ) -> Path:
         """``episodes`` expert demonstrations in ``env`` from ``seed`` in ``<output>/data_<name>`` (recorded
-        unless all there: an interrupted recording is recorded again, with ``record``'s ``action_noise``);
-        the expert's success rate goes to ``results["experts"][name]``."""
+        unless all there: an interrupted recording is recorded again, with ``record``'s ``action_noise`` and
+        ``use_videos``); the expert's success rate goes to ``results["experts"][name]``."""
         name = name or env.task
         path = self.output / f"data_{slug(name)}"
         info = path / "meta" / "info.json"  # LeRobot counts each saved episode there
@@ -317,7 +318,13 @@ class Study:
         self.clock.log(f"{env.task}: recording {episodes} expert episodes from seed {seed} -> {path}")
         shutil.rmtree(path, ignore_errors=True)
         _, tried = record(
-            env, episodes, path, repo_id=f"local/{path.name}", seed=seed, action_noise=action_noise
+            env,
+            episodes,
+            path,
+            repo_id=f"local/{path.name}",
+            seed=seed,
+            use_videos=use_videos,
+            action_noise=action_noise,
         )
         self.results.setdefault("experts", {})[name] = {
             "episodes": episodes,

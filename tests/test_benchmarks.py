@@ -91,6 +91,7 @@ def test_a_mikasa_row_is_named_by_its_camera_answer_vision_lr_backbone_and_evalu
         parse_policy_overrides,
         policy_overrides,
         row_key,
+        row_told,
         training_key,
     )
 
@@ -116,6 +117,15 @@ def test_a_mikasa_row_is_named_by_its_camera_answer_vision_lr_backbone_and_evalu
     both = row_key("T", "top", train_policy={"scheduler": "cosine"}, eval_policy={"cfg_scale": "1"})
     assert both == "T, trained with scheduler=cosine, evaluated with cfg_scale=1"
     assert training_key(both) == "T, trained with scheduler=cosine" and dataset_key(both) == "T"
+    cut = row_key("T", "wrist", 0.0, cnn_stride=16, cut_at_success=True)
+    assert cut.startswith("T, wrist camera, demonstrations cut at success, vision lr 0, EfficientNet-Lite0")
+    assert dataset_key(cut) == "T, wrist camera, demonstrations cut at success"  # a recording of its own
+    lossless = row_key("T", "wrist", 0.0, cut_at_success=True, lossless=True)
+    assert dataset_key(lossless) == "T, wrist camera, demonstrations cut at success, lossless frames"
+    told = row_key("T", "wrist", 0.0, told=True, cnn_stride=16, cut_at_success=True)
+    tasks = {told: {"no memory": {"success": 90.0}}}
+    assert row_told(tasks, cut) == {"no memory": {"success": 90.0}}  # its bound: the told row of the same cut
+    assert row_told(tasks, row_key("T", "wrist", 0.0, cnn_stride=16)) == {}  # not the whole demonstrations'
     with pytest.raises(argparse.ArgumentTypeError, match=r"field=value pairs, got \['cfg_scale'\]"):
         parse_policy_overrides("cfg_scale")
     with pytest.raises(argparse.ArgumentTypeError, match=r"\['cfg_scael'\] are not MemoryVLAConfig fields"):

@@ -94,6 +94,9 @@ ACTION_NOISE = 0.1
 CAMERAS = ("top", "wrist")
 VISION_LR_ROW = ", vision lr "  # the row name's suffix of --vision-lr
 TOLD_ROW = ", told the answer"  # the row name's suffix of --told
+# the row names' suffixes of --cut-at-success and --lossless (each a recording of its own)
+CUT_ROW = ", demonstrations cut at success"
+LOSSLESS_ROW = ", lossless frames"
 CNN_ROW = (
     ", EfficientNet-Lite0 ImageNet (not the paper's ViTs), stride "  # the row name's suffix of --cnn-stride
 )
@@ -133,13 +136,19 @@ def row_key(
     cnn_stride: int | None = None,
     train_policy: dict[str, str] | None = None,
     eval_policy: dict[str, str] | None = None,
+    cut_at_success: bool = False,
+    lossless: bool = False,
 ) -> str:
-    """The table's row name of ``task`` seen through ``camera``, told the answer or not, its vision
+    """The table's row name of ``task`` seen through ``camera``, its demonstrations cut at their first
+    success or whole (``cut_at_success``), their frames stored lossless or as video (``lossless``), told
+    the answer or not, its vision
     backbones trained at ``vision_lr`` (None: the optimizer's lr), the pretrained CNN at ``cnn_stride``
     instead of the ViTs (None: the ViTs), trained with the ``train_policy`` overrides and evaluated with the
     ``eval_policy`` ones (None: neither); without the last one also the checkpoints' name, without the last
     four the dataset's."""
     key = task if camera == "top" else f"{task}, {camera} camera"
+    key = f"{key}{CUT_ROW}" if cut_at_success else key
+    key = f"{key}{LOSSLESS_ROW}" if lossless else key
     key = f"{key}{TOLD_ROW}" if told else key
     key = key if vision_lr is None else f"{key}{VISION_LR_ROW}{vision_lr:g}"
     key = key if cnn_stride is None else f"{key}{CNN_ROW}{cnn_stride}"
@@ -225,6 +234,18 @@ def main() -> None:
         "--told", action="store_true", help="ShellGameTouch: every instruction names the answer (the bound)"
     )
     parser.add_argument(
+        "--cut-at-success",
+        action="store_true",
+        help="record demonstrations that end at their first success, as evaluation episodes do, instead of "
+        "holding at the target to the step limit (a recording and rows of their own)",
+    )
+    parser.add_argument(
+        "--lossless",
+        action="store_true",
+        help="record the frames as PNG images instead of AV1 video, so that training sees the renders that "
+        "evaluation sees (a recording and rows of their own)",
+    )
+    parser.add_argument(
         "--action-noise", type=float, default=ACTION_NOISE, help="the recorder's DART noise; 0 = none"
     )
     parser.add_argument(
@@ -254,11 +275,22 @@ def main() -> None:
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
         env = MikasaEnv(task=task, wrist_camera=args.camera == "wrist", told_answer=args.told)
         key = row_key(
-            task, args.camera, args.vision_lr, args.told, args.cnn_stride, args.train_policy, args.eval_policy
+            task,
+            args.camera,
+            args.vision_lr,
+            args.told,
+            args.cnn_stride,
+            args.train_policy,
+            args.eval_policy,
+            args.cut_at_success,
+            args.lossless,
         )
-        # whole episodes: they hold still at the target after the first success, as the benchmark runs them
-        recorder = replace(env, end_on_success=False)
-        dataset = study.dataset(recorder, args.episodes, RECORD_SEED, dataset_key(key), args.action_noise)
+        # whole episodes (they hold still at the target after the first success, as the official benchmark
+        # runs them) unless cut: success at any step is what both score, and lerobot-eval ends there
+        recorder = replace(env, end_on_success=args.cut_at_success)
+        dataset = study.dataset(
+            recorder, args.episodes, RECORD_SEED, dataset_key(key), args.action_noise, not args.lossless
+        )
         seeds = [int(seed) for seed in args.training_seeds.split(",")]
         for name, seed in [(v.strip(), seed) for v in args.variants.split(",") for seed in seeds]:
             settings = variant_settings(name, args.steps, args.threads, row_overrides, seed)
