@@ -84,6 +84,47 @@ def test_the_far_seeds_are_a_second_evaluation_of_the_same_checkpoint(tmp_path, 
     assert calls == [("e", 3, 4242424242)]
 
 
+def test_the_mikasa_levers_reach_the_recorder_and_lerobot_train(tmp_path, monkeypatch):
+    """--cut-at-success and --lossless record a dataset of their own, --train-policy trains both variants
+    with its overrides into checkpoints of their own (recording, training and evaluation faked)."""
+    import benchmarks.mikasa.memory_vs_none as benchmark_module
+
+    recorded, trained = [], []
+
+    def fake_dataset(self, env, episodes, seed, name, action_noise, use_videos):
+        recorded.append((env.end_on_success, use_videos, name))
+        return tmp_path / "data"
+
+    def fake_checkpoint(self, dataset, name, settings):
+        trained.append((name, settings.policy_overrides))
+        return tmp_path / "ckpt"
+
+    monkeypatch.setattr(benchmark_module.Study, "dataset", fake_dataset)
+    monkeypatch.setattr(benchmark_module.Study, "checkpoint", fake_checkpoint)
+    monkeypatch.setattr(benchmark_module.Study, "variant", lambda self, *keys, run: run())
+    monkeypatch.setattr(benchmark_module, "evaluate_seed_sets", lambda *args: {})
+    monkeypatch.setattr(benchmark_module.Study, "publish", lambda self, table, plot: None)
+    args = ["--camera", "wrist", "--cut-at-success", "--lossless", "--train-policy", "scheduler=cosine"]
+    args += ["--output", str(tmp_path / "work"), "--results", str(tmp_path / "results")]
+    monkeypatch.setattr(sys, "argv", ["memory_vs_none", *args])
+    benchmark_module.main()
+    assert recorded == [
+        (True, False, "ShellGameTouch-VLA-v0, wrist camera, demonstrations cut at success, lossless frames")
+    ]
+    lever = "ShellGameTouch-VLA-v0, wrist camera, demonstrations cut at success, lossless frames, trained with scheduler=cosine"
+    assert [name for name, _ in trained] == [f"{lever} memory", f"{lever} no memory"]
+    assert all(
+        o["scheduler"] == "cosine" and o["image_key"] == "observation.images.wrist" for _, o in trained
+    )
+    monkeypatch.setattr(
+        sys, "argv", ["memory_vs_none", "--output", str(tmp_path / "work"), "--variants", "memory"]
+    )
+    recorded.clear(), trained.clear()
+    benchmark_module.main()  # without the levers: the whole demonstrations as video, the row's own overrides
+    assert recorded == [(False, True, "ShellGameTouch-VLA-v0")]
+    assert trained[0][0] == "ShellGameTouch-VLA-v0 memory" and "scheduler" not in trained[0][1]
+
+
 def test_a_mikasa_row_is_named_by_its_camera_answer_vision_lr_backbone_and_evaluation():
     from benchmarks.mikasa.memory_vs_none import (
         dataset_key,
