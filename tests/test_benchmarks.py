@@ -116,9 +116,7 @@ def test_the_mikasa_levers_reach_the_recorder_and_lerobot_train(tmp_path, monkey
     assert all(
         o["scheduler"] == "cosine" and o["image_key"] == "observation.images.wrist" for _, o in trained
     )
-    monkeypatch.setattr(
-        sys, "argv", ["memory_vs_none", "--output", str(tmp_path / "work"), "--variants", "memory"]
-    )
+    monkeypatch.setattr(sys, "argv", ["memory_vs_none", *args[-4:], "--variants", "memory"])  # same folders
     recorded.clear(), trained.clear()
     benchmark_module.main()  # without the levers: the whole demonstrations as video, the row's own overrides
     assert recorded == [(False, True, "ShellGameTouch-VLA-v0")]
