@@ -125,6 +125,7 @@ def test_the_mikasa_levers_reach_the_recorder_and_lerobot_train(tmp_path, monkey
 
 def test_a_mikasa_row_is_named_by_its_camera_answer_vision_lr_backbone_and_evaluation():
     from benchmarks.mikasa.memory_vs_none import (
+        by_cue_length,
         dataset_key,
         no_head_start,
         parse_policy_overrides,
@@ -170,7 +171,16 @@ def test_a_mikasa_row_is_named_by_its_camera_answer_vision_lr_backbone_and_evalu
     with pytest.raises(argparse.ArgumentTypeError, match=r"\['cfg_scael'\] are not MemoryVLAConfig fields"):
         parse_policy_overrides("cfg_scael=1")
     lines = [{"acts_from": 1}, {"acts_from": 3}, {"acts_from": None}]  # None: a task without targets
-    assert no_head_start(lines, 4) == [] and no_head_start(lines, 2) == [{"acts_from": 3}]
+    assert no_head_start(lines, 4, 4) == [] and no_head_start(lines, 2, 2) == []
+    cues = [{"acts_from": a, "success": a == 4} for a in (1, 2, 3, 4, 5, 8, 9)]
+    # chunks of 4 executed whole: the call at step 4 still sees a 5-step cue and acts from step 5 on
+    assert [line["acts_from"] for line in no_head_start(cues, 4, 4)] == [4, 8]
+    assert no_head_start(cues, 1, 1) == cues  # one action per call: the last call seeing the cue is a no-op
+    assert no_head_start(cues, 1, 3) == []  # an ensemble blends every cue-seeing chunk into later actions
+    assert by_cue_length([*cues, {"acts_from": None, "success": True}], 4, 4) == {
+        "head start": {"episodes": 5, "success": 0.0},
+        "no head start": {"episodes": 2, "success": 50.0},
+    }
     assert policy_overrides("wrist", 0.0, 8) == {
         "image_key": "observation.images.wrist",
         "freeze_vision_backbones": "true",  # lr 0: frozen
@@ -194,7 +204,7 @@ def test_the_protocol_rows_pair_memory_and_no_memory_on_the_same_episodes():
             "outcomes": outcomes,
             "per_episode": per_episode,
             "no head start seeds": ["100", "101"],
-            "by cue length": {"first call all no-op": {"episodes": 2, "success": 50.0}},
+            "by cue length": {"no head start": {"episodes": 2, "success": 50.0}},
             "far seeds": {
                 "success": 100 * sum(far) / len(far),
                 "per_episode": {str(900 + i): s for i, s in enumerate(far)},

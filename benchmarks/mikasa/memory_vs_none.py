@@ -9,7 +9,7 @@ benchmark's seeds (from 4242424242: the first 50 are the official protocol's 50)
 (from 7,000,000: nothing is tuned to the evaluation seeds). Prints a table with 95% Wilson intervals,
 chance, the expert's rate, the paper's MemoryVLA and pi0 numbers, the failure breakdown (the right target
 reached first but not held / a wrong target reached first / none reached) and the success on the episodes
-whose cue outlasts the first model call's actions (no head start from seeing the cue). Writes
+in which no model call that sees the cue has actions that act (no head start from seeing it). Writes
 results/<name>.{json,md,png}.
 
 ``--told`` (ShellGameTouch): the demonstrations and the evaluation name the mug that hides the ball in every
@@ -367,7 +367,7 @@ def protocol_rows(tasks: dict) -> dict:
         told = row_told(tasks, key)
         for name in variants_of(row):
             r, variant, seed = row[name], name.split(SEED_ROW)[0], seed_of(name)
-            o, no_head_start = r["outcomes"], r.get("by cue length", {}).get("first call all no-op")
+            o, no_head_start = r["outcomes"], r.get("by cue length", {}).get("no head start")
             reached = 100 - o["none reached"]
             rows.append(
                 {
@@ -466,30 +466,30 @@ def evaluate_outcomes(
     overall = json.loads((output / "eval_info.json").read_text())["overall"]
     lines = [json.loads(line) for line in outcome_log.read_text().splitlines()]
     outcomes = Counter(line["outcome"] for line in lines)
-    # frames each call executes, as evaluated: every frame with the ensemble, else n_action_steps
-    call_stride = MemoryVLAConfig.from_pretrained(
+    config = MemoryVLAConfig.from_pretrained(
         checkpoint, cli_overrides=[f"--{k}={v}" for k, v in eval_policy.items()]
-    ).call_stride
+    )
+    # steps between two calls, as evaluated (every step with the ensemble, else n_action_steps), and the steps
+    # a call's chunk acts on (the ensemble blends each chunk into its next ensemble_horizon actions)
+    call_stride = config.call_stride
+    reach = config.ensemble_horizon if config.action_ensemble else config.n_action_steps
     return {
         **pooled([overall]),
         "seed": seed,
         "outcomes": {key: 100 * outcomes[key] / overall["n_episodes"] for key in [*OUTCOMES, "failure"]},
-        "by cue length": by_cue_length(lines, call_stride),
+        "by cue length": by_cue_length(lines, call_stride, reach),
         "per_episode": {str(line["seed"]): bool(line["success"]) for line in lines},  # for paired tests
-        "no head start seeds": sorted(str(line["seed"]) for line in no_head_start(lines, call_stride)),
+        "no head start seeds": sorted(str(line["seed"]) for line in no_head_start(lines, call_stride, reach)),
     }
 
 
-def by_cue_length(lines: list[dict], call_stride: int) -> dict:
-    """Success split by whether the first model call (at step 0, where the cue is in view) already acts:
-    the ``call_stride`` actions it executes reach past the cue when actions act from an earlier step, so a
-    policy without memory can start towards the target it sees. Empty for a task without targets to
-    touch."""
+def by_cue_length(lines: list[dict], call_stride: int, reach: int) -> dict:
+    """Success split by whether a model call that sees the cue (one at a step before ``acts_from``, where
+    the ball is still in view) has actions that act: then a policy without memory can start towards the
+    target it sees (a head start). Empty for a task without targets to touch."""
     touch = [line for line in lines if line.get("acts_from") is not None]
-    groups = {
-        "first call acts": [line for line in touch if line["acts_from"] < call_stride],
-        "first call all no-op": no_head_start(lines, call_stride),
-    }
+    clean = no_head_start(touch, call_stride, reach)
+    groups = {"head start": [line for line in touch if line not in clean], "no head start": clean}
     return {
         name: {"episodes": len(group), "success": 100 * sum(line["success"] for line in group) / len(group)}
         for name, group in groups.items()
@@ -497,12 +497,22 @@ def by_cue_length(lines: list[dict], call_stride: int) -> dict:
     }
 
 
-def no_head_start(lines: list[dict], call_stride: int) -> list[dict]:
-    """The episodes whose cue outlasts the first model call's ``call_stride`` executed actions (a property
-    of the episode's seed and of how the evaluation executes chunks)."""
-    return [
-        line for line in lines if (line.get("acts_from") is not None) and line["acts_from"] >= call_stride
-    ]
+def no_head_start(lines: list[dict], call_stride: int, reach: int) -> list[dict]:
+    """The episodes in which no model call that sees the cue influences an action that acts: calls come
+    every ``call_stride`` steps from step 0, a call at step k sees the cue when k < acts_from and its chunk
+    decides the actions of steps k .. k + ``reach`` - 1, which act from step acts_from on. So the last call
+    that sees the cue, at the multiple of ``call_stride`` below acts_from, must reach no further than
+    acts_from - 1 (with chunks executed whole: acts_from a multiple of ``call_stride``). A property of the
+    episode's seed and of how the evaluation executes chunks."""
+    clean = []
+    for line in lines:
+        acts_from = line.get("acts_from")
+        if acts_from is None or acts_from < 1:
+            continue
+        last_seeing = call_stride * ((acts_from - 1) // call_stride)
+        if last_seeing + reach <= acts_from:
+            clean.append(line)
+    return clean
 
 
 def percent(value: float | None) -> str:
@@ -521,7 +531,7 @@ def table(results: dict, experts: dict) -> str:
         for name in variants_of(row):
             r, o = row[name], row[name]["outcomes"]
             far = r.get("far seeds")
-            no_head_start = r.get("by cue length", {}).get("first call all no-op")
+            no_head_start = r.get("by cue length", {}).get("no head start")
             expert = experts.get(dataset_key(task))
             memory_vla, pi0 = PAPER.get(family(task), (None, None))
             # a task without candidates to reach (InterceptMedium) has no breakdown, only success or failure
