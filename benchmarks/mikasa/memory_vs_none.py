@@ -488,8 +488,10 @@ def by_cue_length(lines: list[dict], call_stride: int, reach: int) -> dict:
     the ball is still in view) has actions that act: then a policy without memory can start towards the
     target it sees (a head start). Empty for a task without targets to touch."""
     touch = [line for line in lines if line.get("acts_from") is not None]
-    clean = no_head_start(touch, call_stride, reach)
-    groups = {"head start": [line for line in touch if line not in clean], "no head start": clean}
+    groups = {
+        "head start": [line for line in touch if not without_head_start(line, call_stride, reach)],
+        "no head start": no_head_start(touch, call_stride, reach),
+    }
     return {
         name: {"episodes": len(group), "success": 100 * sum(line["success"] for line in group) / len(group)}
         for name, group in groups.items()
@@ -498,21 +500,22 @@ def by_cue_length(lines: list[dict], call_stride: int, reach: int) -> dict:
 
 
 def no_head_start(lines: list[dict], call_stride: int, reach: int) -> list[dict]:
-    """The episodes in which no model call that sees the cue influences an action that acts: calls come
-    every ``call_stride`` steps from step 0, a call at step k sees the cue when k < acts_from and its chunk
-    decides the actions of steps k .. k + ``reach`` - 1, which act from step acts_from on. So the last call
-    that sees the cue, at the multiple of ``call_stride`` below acts_from, must reach no further than
-    acts_from - 1 (with chunks executed whole: acts_from a multiple of ``call_stride``). A property of the
-    episode's seed and of how the evaluation executes chunks."""
-    clean = []
-    for line in lines:
-        acts_from = line.get("acts_from")
-        if acts_from is None or acts_from < 1:
-            continue
-        last_seeing = call_stride * ((acts_from - 1) // call_stride)
-        if last_seeing + reach <= acts_from:
-            clean.append(line)
-    return clean
+    """The episodes of ``lines`` that ``without_head_start`` keeps."""
+    return [line for line in lines if without_head_start(line, call_stride, reach)]
+
+
+def without_head_start(line: dict, call_stride: int, reach: int) -> bool:
+    """Whether no model call that sees the episode's cue influences an action that acts: calls come every
+    ``call_stride`` steps from step 0, a call at step k sees the cue when k < acts_from and its chunk decides
+    the actions of steps k .. k + ``reach`` - 1, which act from step acts_from on. So the last call that sees
+    the cue, at the multiple of ``call_stride`` below acts_from, must reach no further than acts_from - 1
+    (with chunks executed whole: acts_from a multiple of ``call_stride``). A property of the episode's seed
+    and of how the evaluation executes chunks; false for an episode without a cue."""
+    acts_from = line.get("acts_from")
+    if acts_from is None or acts_from < 1:
+        return False
+    last_seeing = call_stride * ((acts_from - 1) // call_stride)
+    return last_seeing + reach <= acts_from
 
 
 def percent(value: float | None) -> str:
